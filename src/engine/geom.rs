@@ -1,0 +1,624 @@
+//! Robust line (plane trace) fits and circle fits, hand-written and tested.
+//!
+//! Every iterative routine has an explicit tolerance and iteration cap and
+//! reports non-convergence as a value.
+
+/// A line `{p : n . p = c}` with unit normal `n`, in a 2D frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Line {
+    pub nx: f64,
+    pub ny: f64,
+    pub c: f64,
+}
+
+impl Line {
+    #[inline]
+    pub fn signed_distance(&self, x: f64, y: f64) -> f64 {
+        self.nx * x + self.ny * y - self.c
+    }
+    /// Normalises so that `c >= 0`: `n` then points from the origin to the line.
+    pub fn facing_origin_out(self) -> Line {
+        if self.c < 0.0 {
+            Line { nx: -self.nx, ny: -self.ny, c: -self.c }
+        } else {
+            self
+        }
+    }
+}
+
+/// The result of a robust line fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineFit {
+    pub line: Line,
+    /// Robust scale of the inlier residuals (mm).
+    pub sigma: f64,
+    pub inliers: usize,
+    /// Covariance of (normal angle [rad], c [mm]).
+    pub var_angle: f64,
+    pub var_c: f64,
+    pub cov_angle_c: f64,
+    pub iterations: usize,
+    pub converged: bool,
+}
+
+/// Total least squares line through weighted points.
+pub fn tls_line(pts: &[(f64, f64)], w: &[f64]) -> Option<Line> {
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for (&(x, y), &wi) in pts.iter().zip(w) {
+        sw += wi;
+        sx += wi * x;
+        sy += wi * y;
+    }
+    if sw <= 0.0 {
+        return None;
+    }
+    let (mx, my) = (sx / sw, sy / sw);
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for (&(x, y), &wi) in pts.iter().zip(w) {
+        let (dx, dy) = (x - mx, y - my);
+        sxx += wi * dx * dx;
+        syy += wi * dy * dy;
+        sxy += wi * dx * dy;
+    }
+    // The normal is the eigenvector of the scatter matrix with the smaller eigenvalue.
+    let theta = 0.5 * (2.0 * sxy).atan2(sxx - syy); // direction of the line
+    let (nx, ny) = (-theta.sin(), theta.cos());
+    if !(nx.is_finite() && ny.is_finite()) {
+        return None;
+    }
+    Some(Line { nx, ny, c: nx * mx + ny * my })
+}
+
+pub fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let k = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *m
+}
+
+/// Configuration of the robust line fit.
+#[derive(Debug, Clone, Copy)]
+pub struct RobustLineConfig {
+    /// Tukey biweight tuning constant, in robust sigmas.
+    pub tukey_c: f64,
+    /// Floor on the residual scale (mm): the range quantisation and then some.
+    pub min_sigma: f64,
+    pub max_iterations: usize,
+    /// Convergence: change of the normal angle (rad) and offset (mm).
+    pub tolerance: f64,
+}
+
+impl Default for RobustLineConfig {
+    fn default() -> Self {
+        RobustLineConfig { tukey_c: 4.685, min_sigma: 0.2, max_iterations: 30, tolerance: 1e-9 }
+    }
+}
+
+/// Robust line fit: least-median-of-squares start over a deterministic set of
+/// candidate pairs, then iteratively reweighted TLS with Tukey's biweight.
+/// The port, what is behind it, side walls and stray returns are outliers.
+pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit> {
+    let n = pts.len();
+    if n < 3 {
+        return None;
+    }
+    // LMedS start from up to ~24 spread points.
+    let k = n.min(24);
+    let pick: Vec<usize> = (0..k).map(|i| i * (n - 1) / (k - 1).max(1)).collect();
+    let mut best: Option<(f64, Line)> = None;
+    let mut res = Vec::with_capacity(n);
+    let stride = (n / 400).max(1); // the median is judged on a subsample
+    for a in 0..k {
+        for b in a + 1..k {
+            let (p, q) = (pts[pick[a]], pts[pick[b]]);
+            let (dx, dy) = (q.0 - p.0, q.1 - p.1);
+            let len = (dx * dx + dy * dy).sqrt();
+            if len < 1e-6 {
+                continue;
+            }
+            let l = Line { nx: -dy / len, ny: dx / len, c: (-dy * p.0 + dx * p.1) / len };
+            res.clear();
+            res.extend(pts.iter().step_by(stride).map(|&(x, y)| l.signed_distance(x, y).powi(2)));
+            let med = median(&mut res);
+            if best.as_ref().is_none_or(|(m, _)| med < *m) {
+                best = Some((med, l));
+            }
+        }
+    }
+    let (med, line) = best?;
+    let sigma = (1.4826 * (1.0 + 5.0 / (n as f64 - 2.0).max(1.0)) * med.sqrt()).max(cfg.min_sigma);
+    robust_line_from(pts, line, sigma, cfg)
+}
+
+/// Iteratively reweighted TLS (Tukey's biweight) from a given start line and scale.
+pub fn robust_line_from(pts: &[(f64, f64)], start: Line, sigma0: f64, cfg: &RobustLineConfig) -> Option<LineFit> {
+    let n = pts.len();
+    if n < 3 {
+        return None;
+    }
+    let mut line = start;
+    let mut sigma = sigma0.max(cfg.min_sigma);
+    let mut res = Vec::with_capacity(n);
+    let mut w = vec![0.0; n];
+    let mut converged = false;
+    let mut iterations = 0;
+    for it in 0..cfg.max_iterations {
+        iterations = it + 1;
+        let cut = cfg.tukey_c * sigma;
+        for (wi, &(x, y)) in w.iter_mut().zip(pts) {
+            let u = line.signed_distance(x, y) / cut;
+            *wi = if u.abs() < 1.0 { (1.0 - u * u).powi(2) } else { 0.0 };
+        }
+        let Some(new) = tls_line(pts, &w) else { break };
+        let new = if new.nx * line.nx + new.ny * line.ny < 0.0 {
+            Line { nx: -new.nx, ny: -new.ny, c: -new.c }
+        } else {
+            new
+        };
+        let dang = (new.nx * line.ny - new.ny * line.nx).abs();
+        let dc = (new.c - line.c).abs();
+        line = new;
+        // Re-estimate the scale from the residuals of the points kept.
+        res.clear();
+        res.extend(
+            pts.iter()
+                .map(|&(x, y)| line.signed_distance(x, y).abs())
+                .filter(|r| *r < 3.0 * cut),
+        );
+        if res.len() >= 3 {
+            sigma = (1.4826 * median(&mut res)).max(cfg.min_sigma);
+        }
+        if dang < cfg.tolerance && dc < cfg.tolerance * 1e3 {
+            converged = true;
+            break;
+        }
+    }
+    // Covariance from the inliers: normal angle and offset.
+    let cut = cfg.tukey_c * sigma;
+    let (mut sw, mut st, mut stt) = (0.0, 0.0, 0.0);
+    let mut inliers = 0usize;
+    let (tx, ty) = (-line.ny, line.nx);
+    for &(x, y) in pts {
+        if line.signed_distance(x, y).abs() < cut {
+            let t = tx * x + ty * y;
+            sw += 1.0;
+            st += t;
+            stt += t * t;
+            inliers += 1;
+        }
+    }
+    if inliers < 3 {
+        return None;
+    }
+    // Residual r = n(phi).p - c; d r/d phi = t, d r/d c = -1. Normal equations:
+    // [stt, -st; -st, sw] / sigma^2.
+    let det = stt * sw - st * st;
+    if det <= 0.0 {
+        return None;
+    }
+    let s2 = sigma * sigma;
+    let var_angle = s2 * sw / det;
+    let var_c = s2 * stt / det;
+    let cov_angle_c = s2 * st / det;
+    Some(LineFit { line, sigma, inliers, var_angle, var_c, cov_angle_c, iterations, converged })
+}
+
+/// A circle in a 2D frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Circle {
+    pub cx: f64,
+    pub cy: f64,
+    pub r: f64,
+}
+
+/// Taubin's algebraic circle fit (Taubin 1991, as in Chernov's "Circular and
+/// linear regression"): a good start for the geometric fit, also on arcs.
+pub fn taubin(pts: &[(f64, f64)]) -> Option<Circle> {
+    let n = pts.len();
+    if n < 3 {
+        return None;
+    }
+    let nf = n as f64;
+    let (mx, my) = pts.iter().fold((0.0, 0.0), |(a, b), &(x, y)| (a + x, b + y));
+    let (mx, my) = (mx / nf, my / nf);
+    let (mut mxx, mut myy, mut mxy, mut mxz, mut myz, mut mzz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(x, y) in pts {
+        let (xi, yi) = (x - mx, y - my);
+        let zi = xi * xi + yi * yi;
+        mxy += xi * yi;
+        mxx += xi * xi;
+        myy += yi * yi;
+        mxz += xi * zi;
+        myz += yi * zi;
+        mzz += zi * zi;
+    }
+    mxx /= nf;
+    myy /= nf;
+    mxy /= nf;
+    mxz /= nf;
+    myz /= nf;
+    mzz /= nf;
+    let mz = mxx + myy;
+    let cov_xy = mxx * myy - mxy * mxy;
+    let var_z = mzz - mz * mz;
+    let a3 = 4.0 * mz;
+    let a2 = -3.0 * mz * mz - mzz;
+    let a1 = var_z * mz + 4.0 * cov_xy * mz - mxz * mxz - myz * myz;
+    let a0 = mxz * (mxz * myy - myz * mxy) + myz * (myz * mxx - mxz * mxy) - var_z * cov_xy;
+    let a22 = a2 + a2;
+    let a33 = a3 + a3 + a3;
+    // Newton from x = 0 on the characteristic polynomial.
+    let (mut x, mut y) = (0.0f64, a0);
+    for _ in 0..99 {
+        let dy = a1 + x * (a22 + a33 * x);
+        if dy == 0.0 {
+            break;
+        }
+        let xnew = x - y / dy;
+        if xnew == x || !xnew.is_finite() {
+            break;
+        }
+        let ynew = a0 + xnew * (a1 + xnew * (a2 + xnew * a3));
+        if ynew.abs() >= y.abs() {
+            break;
+        }
+        x = xnew;
+        y = ynew;
+    }
+    let det = x * x - x * mz + cov_xy;
+    if det.abs() < 1e-300 {
+        return None;
+    }
+    let cx = (mxz * (myy - x) - myz * mxy) / det / 2.0;
+    let cy = (myz * (mxx - x) - mxz * mxy) / det / 2.0;
+    let r = (cx * cx + cy * cy + mz).sqrt();
+    let c = Circle { cx: cx + mx, cy: cy + my, r };
+    (c.cx.is_finite() && c.cy.is_finite() && c.r.is_finite()).then_some(c)
+}
+
+/// A point for the geometric circle fit, with its 1-sigma errors along x and y.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitPoint {
+    pub x: f64,
+    pub y: f64,
+    pub sx: f64,
+    pub sy: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct CircleFitConfig {
+    /// Optional radius prior: (radius, 1-sigma).
+    pub radius_prior: Option<(f64, f64)>,
+    pub max_iterations: usize,
+    /// Convergence on the parameter step (same units as the points).
+    pub tolerance: f64,
+    /// Points whose normalised residual exceeds this are rejected.
+    pub reject_sigmas: f64,
+    pub max_reject_rounds: usize,
+}
+
+impl Default for CircleFitConfig {
+    fn default() -> Self {
+        CircleFitConfig {
+            radius_prior: None,
+            max_iterations: 100,
+            tolerance: 1e-10,
+            reject_sigmas: 4.0,
+            max_reject_rounds: 4,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CircleFit {
+    pub circle: Circle,
+    /// Covariance of (cx, cy, r), scaled by the reduced chi-square when that
+    /// exceeds 1 (the data are noisier than their stated errors).
+    pub cov: [[f64; 3]; 3],
+    pub chi2: f64,
+    pub dof: usize,
+    /// Which input points were kept.
+    pub inlier: Vec<bool>,
+    /// RMS of the geometric residuals of the inliers (mm).
+    pub rms: f64,
+    pub iterations: usize,
+    pub converged: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CircleFitError {
+    TooFewPoints,
+    Degenerate,
+    NotConverged,
+}
+
+fn point_sigma2(p: &FitPoint, c: &Circle) -> f64 {
+    // Variance of the radial residual: project the x/y errors on the radial direction.
+    let (dx, dy) = (p.x - c.cx, p.y - c.cy);
+    let d = (dx * dx + dy * dy).sqrt().max(1e-12);
+    let (ux, uy) = (dx / d, dy / d);
+    (ux * p.sx).powi(2) + (uy * p.sy).powi(2) + 1e-8
+}
+
+/// One Levenberg–Marquardt solve on the points where `use_pt` is true.
+fn lm(
+    pts: &[FitPoint],
+    use_pt: &[bool],
+    start: Circle,
+    cfg: &CircleFitConfig,
+) -> Result<(Circle, [[f64; 3]; 3], f64, usize, bool), CircleFitError> {
+    let cost = |c: &Circle| -> f64 {
+        let mut s = 0.0;
+        for (p, &u) in pts.iter().zip(use_pt) {
+            if u {
+                let r = ((p.x - c.cx).hypot(p.y - c.cy)) - c.r;
+                s += r * r / point_sigma2(p, c);
+            }
+        }
+        if let Some((r0, sr)) = cfg.radius_prior {
+            s += ((c.r - r0) / sr).powi(2);
+        }
+        s
+    };
+    let mut c = start;
+    let mut lambda = 1e-3;
+    let mut f = cost(&c);
+    let mut converged = false;
+    let mut it = 0;
+    let mut jtj = [[0.0; 3]; 3];
+    while it < cfg.max_iterations {
+        it += 1;
+        jtj = [[0.0; 3]; 3];
+        let mut jtr = [0.0; 3];
+        for (p, &u) in pts.iter().zip(use_pt) {
+            if !u {
+                continue;
+            }
+            let (dx, dy) = (p.x - c.cx, p.y - c.cy);
+            let d = dx.hypot(dy).max(1e-12);
+            let w = 1.0 / point_sigma2(p, &c);
+            let res = d - c.r;
+            let j = [-dx / d, -dy / d, -1.0];
+            for a in 0..3 {
+                jtr[a] += w * j[a] * res;
+                for b in 0..3 {
+                    jtj[a][b] += w * j[a] * j[b];
+                }
+            }
+        }
+        if let Some((r0, sr)) = cfg.radius_prior {
+            let w = 1.0 / (sr * sr);
+            jtj[2][2] += w;
+            jtr[2] += w * (c.r - r0);
+        }
+        let mut improved = false;
+        for _ in 0..20 {
+            let mut a = jtj;
+            for (k, row) in a.iter_mut().enumerate() {
+                row[k] *= 1.0 + lambda;
+            }
+            let Some(step) = solve3(&a, &[-jtr[0], -jtr[1], -jtr[2]]) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let cand = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
+            let fc = cost(&cand);
+            if fc.is_finite() && fc <= f {
+                let small = step.iter().map(|s| s.abs()).fold(0.0, f64::max) < cfg.tolerance;
+                c = cand;
+                f = fc;
+                lambda = (lambda * 0.3).max(1e-12);
+                improved = true;
+                if small {
+                    converged = true;
+                }
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            // No step lowers the cost: we are at the minimum to machine precision.
+            converged = true;
+        }
+        if converged {
+            break;
+        }
+    }
+    let cov = invert3(&jtj).ok_or(CircleFitError::Degenerate)?;
+    Ok((c, cov, f, it, converged))
+}
+
+/// Geometric circle fit: Taubin start, Levenberg–Marquardt on the weighted
+/// radial residuals, optional radius prior, and rounds of outlier rejection.
+pub fn fit_circle(pts: &[FitPoint], cfg: &CircleFitConfig) -> Result<CircleFit, CircleFitError> {
+    if pts.len() < 3 || (pts.len() < 4 && cfg.radius_prior.is_none()) {
+        return Err(CircleFitError::TooFewPoints);
+    }
+    let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, p.y)).collect();
+    let mut start = taubin(&xy).ok_or(CircleFitError::Degenerate)?;
+    if let Some((r0, _)) = cfg.radius_prior {
+        if !(start.r.is_finite() && start.r < 10.0 * r0) {
+            start.r = r0;
+        }
+    }
+    let mut use_pt = vec![true; pts.len()];
+    let mut total_it = 0;
+    for round in 0..=cfg.max_reject_rounds {
+        let (c, cov, chi2, it, converged) = lm(pts, &use_pt, start, cfg)?;
+        total_it += it;
+        let n_used = use_pt.iter().filter(|u| **u).count();
+        let n_par = if cfg.radius_prior.is_some() { 2 } else { 3 };
+        let dof = (n_used + usize::from(cfg.radius_prior.is_some())).saturating_sub(3);
+        if n_used < 3 + (3 - n_par) {
+            return Err(CircleFitError::TooFewPoints);
+        }
+        // Normalised residuals, with the scale estimated robustly.
+        let z: Vec<f64> = pts
+            .iter()
+            .map(|p| ((p.x - c.cx).hypot(p.y - c.cy) - c.r) / point_sigma2(p, &c).sqrt())
+            .collect();
+        let mut absz: Vec<f64> = z.iter().zip(&use_pt).filter(|(_, u)| **u).map(|(v, _)| v.abs()).collect();
+        let scale = (1.4826 * median(&mut absz)).max(1.0);
+        let new_use: Vec<bool> = z.iter().map(|v| v.abs() <= cfg.reject_sigmas * scale).collect();
+        let last = round == cfg.max_reject_rounds || new_use == use_pt;
+        if last || new_use.iter().filter(|u| **u).count() < 5 {
+            let red = if dof > 0 { chi2 / dof as f64 } else { 1.0 };
+            let s = red.max(1.0);
+            let mut cov = cov;
+            for row in cov.iter_mut() {
+                for v in row.iter_mut() {
+                    *v *= s;
+                }
+            }
+            let mut sq = 0.0;
+            for (p, &u) in pts.iter().zip(&use_pt) {
+                if u {
+                    sq += ((p.x - c.cx).hypot(p.y - c.cy) - c.r).powi(2);
+                }
+            }
+            if !converged {
+                return Err(CircleFitError::NotConverged);
+            }
+            return Ok(CircleFit {
+                circle: c,
+                cov,
+                chi2,
+                dof,
+                inlier: use_pt,
+                rms: (sq / n_used as f64).sqrt(),
+                iterations: total_it,
+                converged,
+            });
+        }
+        use_pt = new_use;
+        start = c;
+    }
+    Err(CircleFitError::NotConverged)
+}
+
+pub fn solve3(a: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
+    let inv = invert3(a)?;
+    Some([
+        inv[0][0] * b[0] + inv[0][1] * b[1] + inv[0][2] * b[2],
+        inv[1][0] * b[0] + inv[1][1] * b[1] + inv[1][2] * b[2],
+        inv[2][0] * b[0] + inv[2][1] * b[1] + inv[2][2] * b[2],
+    ])
+}
+
+pub fn invert3(a: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let m = nalgebra::Matrix3::from_fn(|i, j| a[i][j]);
+    let inv = m.try_inverse()?;
+    if inv.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    Some([
+        [inv[(0, 0)], inv[(0, 1)], inv[(0, 2)]],
+        [inv[(1, 0)], inv[(1, 1)], inv[(1, 2)]],
+        [inv[(2, 0)], inv[(2, 1)], inv[(2, 2)]],
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+
+    fn circle_points(c: Circle, from: f64, to: f64, n: usize, noise: f64, seed: u64) -> Vec<FitPoint> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let g = Normal::new(0.0, noise.max(1e-12)).unwrap();
+        (0..n)
+            .map(|i| {
+                let t = from + (to - from) * i as f64 / (n - 1) as f64;
+                FitPoint {
+                    x: c.cx + c.r * t.cos() + g.sample(&mut rng),
+                    y: c.cy + c.r * t.sin() + g.sample(&mut rng),
+                    sx: noise.max(1e-3),
+                    sy: noise.max(1e-3),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn recovers_known_circles_full_and_partial() {
+        // (circle, arc from, arc to, noise, tolerance on centre)
+        let cases = [
+            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, 0.0, 6.2, 0.0, 1e-7),
+            (Circle { cx: -50.0, cy: 10.0, r: 5.0 }, 0.0, 6.2, 0.01, 0.01),
+            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, 0.3, 2.0, 0.0, 1e-6), // quarter arc
+            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, -0.8, 0.8, 0.05, 0.5), // short noisy arc
+            (Circle { cx: 1000.0, cy: -3.0, r: 150.0 }, 1.0, 4.0, 0.2, 0.3),
+        ];
+        for (k, (c, a, b, noise, tol)) in cases.into_iter().enumerate() {
+            let pts = circle_points(c, a, b, 40, noise, k as u64);
+            let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, p.y)).collect();
+            let t = taubin(&xy).unwrap();
+            assert!((t.cx - c.cx).hypot(t.cy - c.cy) < 10.0 * tol.max(1e-3), "taubin case {k}: {t:?}");
+            let f = fit_circle(&pts, &CircleFitConfig::default()).unwrap();
+            let e = (f.circle.cx - c.cx).hypot(f.circle.cy - c.cy);
+            assert!(e < tol, "case {k}: {:?} err {e}", f.circle);
+            assert!((f.circle.r - c.r).abs() < tol * 2.0, "case {k}: r {}", f.circle.r);
+        }
+    }
+
+    #[test]
+    fn radius_prior_and_outliers() {
+        let c = Circle { cx: 0.0, cy: 0.0, r: 20.0 };
+        let mut pts = circle_points(c, 0.0, 6.2, 30, 0.1, 9);
+        pts[3].x += 8.0; // a gross outlier
+        pts[17].y -= 6.0;
+        let cfg = CircleFitConfig { radius_prior: Some((20.0, 0.5)), ..Default::default() };
+        let f = fit_circle(&pts, &cfg).unwrap();
+        assert!(!f.inlier[3] && !f.inlier[17], "outliers must be rejected");
+        assert!(f.circle.cx.hypot(f.circle.cy) < 0.1, "{:?}", f.circle);
+        assert!((f.circle.r - 20.0).abs() < 0.1);
+    }
+
+    #[test]
+    fn covariance_is_honest() {
+        // Over many noisy fits, the spread of the centre matches the stated sigma.
+        let c = Circle { cx: 0.0, cy: 0.0, r: 20.0 };
+        let mut zs = Vec::new();
+        for seed in 0..300 {
+            let pts = circle_points(c, 0.0, 6.2, 24, 0.5, 100 + seed);
+            let f = fit_circle(&pts, &CircleFitConfig { max_reject_rounds: 0, ..Default::default() }).unwrap();
+            zs.push(f.circle.cx / f.cov[0][0].sqrt());
+        }
+        let var = zs.iter().map(|z| z * z).sum::<f64>() / zs.len() as f64;
+        assert!((0.75..1.3).contains(&var), "normalised variance {var}");
+    }
+
+    #[test]
+    fn robust_line_ignores_the_hole() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let g = Normal::new(0.0, 1.5).unwrap();
+        // wall y = -305 seen from the origin, with a hole whose returns are 80 mm behind
+        let mut pts = Vec::new();
+        for i in 0..400 {
+            let x = -60.0 + 0.3 * i as f64;
+            let behind = (x - 3.0).abs() < 20.0 && rng.gen_bool(0.7);
+            let y = -305.0 - if behind { 80.0 } else { 0.0 } + g.sample(&mut rng);
+            pts.push((x, y));
+        }
+        let f = robust_line(&pts, &RobustLineConfig::default()).unwrap();
+        let l = f.line.facing_origin_out();
+        assert!((l.c - 305.0).abs() < 0.3, "{l:?}");
+        assert!(l.ny < -0.9999, "{l:?}");
+        assert!(f.converged);
+        assert!((f.sigma - 1.5).abs() < 0.3, "sigma {}", f.sigma);
+    }
+
+    #[test]
+    fn solve3_matches() {
+        let a = [[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]];
+        let x = solve3(&a, &[1.0, 2.0, 3.0]).unwrap();
+        for (i, row) in a.iter().enumerate() {
+            let b = row[0] * x[0] + row[1] * x[1] + row[2] * x[2];
+            assert!((b - [1.0, 2.0, 3.0][i]).abs() < 1e-12);
+        }
+        assert!(invert3(&[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]]).is_none());
+    }
+}
