@@ -17,11 +17,15 @@
 //!    Levenberg–Marquardt, optional radius prior, outlier rejection), and the
 //!    covariance, with the pose's own uncertainty, gives the confidence.
 
-use super::geom::{fit_circle, robust_line, robust_line_from, CircleFitConfig, FitPoint, LineFit, RobustLineConfig};
+use super::geom::{
+    fit_circle, robust_line, robust_line_from, CircleFitConfig, FitPoint, LineFit, RobustLineConfig,
+};
 use super::prob::prob_within_ball;
 use super::scan::{group_by_height, Scan};
 use super::transform::{corrected_yaw, wrap180};
-use super::{EdgePoint, FitDiagnostics, LocateConfig, LocateError, Location, Method, NotFound, Reference};
+use super::{
+    EdgePoint, FitDiagnostics, LocateConfig, LocateError, Location, Method, NotFound, Reference,
+};
 use nalgebra::{Matrix3, Vector3};
 
 /// Tunables of the fit method, with explicit tolerances.
@@ -101,7 +105,11 @@ impl Grid {
     fn near_hole(&self, r: usize, b: usize) -> bool {
         let r0 = r.saturating_sub(1);
         let r1 = (r + 1).min(self.rows - 1);
-        (r0..=r1).any(|rr| [BINS - 1, 0, 1].iter().any(|&db| self.is_hole(rr, (b + db) % BINS)))
+        (r0..=r1).any(|rr| {
+            [BINS - 1, 0, 1]
+                .iter()
+                .any(|&db| self.is_hole(rr, (b + db) % BINS))
+        })
     }
     fn is_hole(&self, r: usize, b: usize) -> bool {
         let i = self.idx(r, b);
@@ -109,7 +117,12 @@ impl Grid {
     }
 }
 
-fn build_grid(scan: &Scan, rows: &[(f64, Vec<usize>)], window: Option<(f64, f64)>, jump: f64) -> Grid {
+fn build_grid(
+    scan: &Scan,
+    rows: &[(f64, Vec<usize>)],
+    window: Option<(f64, f64)>,
+    jump: f64,
+) -> Grid {
     let n = rows.len() * BINS;
     let mut g = Grid {
         rows: rows.len(),
@@ -143,7 +156,11 @@ fn build_grid(scan: &Scan, rows: &[(f64, Vec<usize>)], window: Option<(f64, f64)
     let mut col = Vec::with_capacity(rows.len());
     for b in 0..BINS {
         col.clear();
-        col.extend((0..rows.len()).map(|r| g.min[r * BINS + b]).filter(|v| v.is_finite()));
+        col.extend(
+            (0..rows.len())
+                .map(|r| g.min[r * BINS + b])
+                .filter(|v| v.is_finite()),
+        );
         if col.len() < 3 {
             continue;
         }
@@ -233,8 +250,17 @@ fn components(g: &Grid) -> Vec<Component> {
                 sy += t.sin();
             }
             let center = sy.atan2(sx).to_degrees().rem_euclid(360.0);
-            let half = cells.iter().map(|&(_, cb)| wrap180(cb as f64 + 0.5 - center).abs() + 0.5).fold(0.0, f64::max);
-            out.push(Component { cells, row_lo, row_hi, center_deg: center, half_span_deg: half });
+            let half = cells
+                .iter()
+                .map(|&(_, cb)| wrap180(cb as f64 + 0.5 - center).abs() + 0.5)
+                .fold(0.0, f64::max);
+            out.push(Component {
+                cells,
+                row_lo,
+                row_hi,
+                center_deg: center,
+                half_span_deg: half,
+            });
         }
     }
     out
@@ -247,16 +273,31 @@ struct Near {
     row: usize,
 }
 
-fn gather(scan: &Scan, rows: &[(f64, Vec<usize>)], row_range: (usize, usize), center_deg: f64, half_deg: f64) -> Vec<Near> {
+fn gather(
+    scan: &Scan,
+    rows: &[(f64, Vec<usize>)],
+    row_range: (usize, usize),
+    center_deg: f64,
+    half_deg: f64,
+) -> Vec<Near> {
     let sign = scan.sensor.direction.sign();
     let mut out = Vec::new();
-    for (r, (_, rots)) in rows.iter().enumerate().take(row_range.1 + 1).skip(row_range.0) {
+    for (r, (_, rots)) in rows
+        .iter()
+        .enumerate()
+        .take(row_range.1 + 1)
+        .skip(row_range.0)
+    {
         for &ri in rots {
             let rot = &scan.rotations[ri];
             for i in 0..rot.len() {
                 let a = rot.angle_deg[i];
                 if wrap180(a - center_deg).abs() <= half_deg {
-                    out.push(Near { theta: (sign * a).to_radians(), range: rot.range(i), row: r });
+                    out.push(Near {
+                        theta: (sign * a).to_radians(),
+                        range: rot.range(i),
+                        row: r,
+                    });
                 }
             }
         }
@@ -300,7 +341,13 @@ impl Wall {
 
 /// Sensor-frame points of the valid samples near an angle, leaving out
 /// hole cells and their neighbours (edge pixels bias a wall fit).
-fn wall_points(scan: &Scan, rows: &[(f64, Vec<usize>)], grid: &Grid, center_deg: f64, half_deg: f64) -> Vec<(f64, f64)> {
+fn wall_points(
+    scan: &Scan,
+    rows: &[(f64, Vec<usize>)],
+    grid: &Grid,
+    center_deg: f64,
+    half_deg: f64,
+) -> Vec<(f64, f64)> {
     let sign = scan.sensor.direction.sign();
     let mut out = Vec::new();
     for (r, (_, rots)) in rows.iter().enumerate() {
@@ -439,7 +486,10 @@ fn analyse(
         .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
     let wall = Wall::from_fit(&first);
     if wall.sigma > 15.0 {
-        return Err(NotFound::NotAPort(format!("the wall around it is not flat ({:.1} mm)", wall.sigma)));
+        return Err(NotFound::NotAPort(format!(
+            "the wall around it is not flat ({:.1} mm)",
+            wall.sigma
+        )));
     }
     let band = (p.wall_band_sigmas * wall.sigma).max(p.wall_band_floor_mm);
     let jump = p.hole_jump_mm.max(band + 2.0);
@@ -461,16 +511,28 @@ fn analyse(
         }
     }
     if left_n < 20 || right_n < 20 {
-        return Err(NotFound::NotAPort("the hole is not framed by wall on both sides".into()));
+        return Err(NotFound::NotAPort(
+            "the hole is not framed by wall on both sides".into(),
+        ));
     }
 
     // Yaw: from the reference plane when given.
     let (yaw_deg, yaw_var, ref_beta, ref_sigma) = match reference {
         Some((rw, beta, ideal)) => {
             let yaw = corrected_yaw(scan.sensor.direction, scan.sensor.yaw_deg, beta, ideal);
-            (yaw, rw.var_angle, Some(beta), Some(rw.var_angle.sqrt().to_degrees()))
+            (
+                yaw,
+                rw.var_angle,
+                Some(beta),
+                Some(rw.var_angle.sqrt().to_degrees()),
+            )
         }
-        None => (scan.sensor.yaw_deg, p.nominal_yaw_sigma_deg.to_radians().powi(2), None, None),
+        None => (
+            scan.sensor.yaw_deg,
+            p.nominal_yaw_sigma_deg.to_radians().powi(2),
+            None,
+            None,
+        ),
     };
 
     // Edges per layer.
@@ -504,7 +566,10 @@ fn analyse(
         v.sort_by(|a, b| a.0.total_cmp(&b.0));
         // Without far returns in the hole (nothing behind the port), missing
         // returns are the hole; with them, missing returns are edge pixels.
-        let core: Vec<&(f64, Class, bool)> = v.iter().filter(|x| (x.0 - s_center).abs() <= s_half).collect();
+        let core: Vec<&(f64, Class, bool)> = v
+            .iter()
+            .filter(|x| (x.0 - s_center).abs() <= s_half)
+            .collect();
         let far_in_core = core.iter().filter(|x| x.1 == Class::Hole).count();
         let drop_in_core = core.iter().filter(|x| x.2).count();
         let walls_in_core = core.iter().filter(|x| x.1 == Class::Wall).count();
@@ -513,35 +578,68 @@ fn analyse(
             .iter()
             .map(|&(s, c, d)| (s, if d && drop_is_hole { Class::Hole } else { c }))
             .collect();
-        let holes: Vec<f64> = seq.iter().filter(|x| x.1 == Class::Hole && (x.0 - s_center).abs() <= s_half).map(|x| x.0).collect();
+        let holes: Vec<f64> = seq
+            .iter()
+            .filter(|x| x.1 == Class::Hole && (x.0 - s_center).abs() <= s_half)
+            .map(|x| x.0)
+            .collect();
         if holes.len() < 2 || (walls_in_core > 4 * holes.len()) {
-            edges.push(RowEdges { z, left: None, right: None });
+            edges.push(RowEdges {
+                z,
+                left: None,
+                right: None,
+            });
             continue;
         }
         let mut hs = holes.clone();
         let mid = super::geom::median(&mut hs);
         let left: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 <= mid).collect();
         let right: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 >= mid).collect();
-        edges.push(RowEdges { z, left: best_split(&left, true), right: best_split(&right, false) });
+        edges.push(RowEdges {
+            z,
+            left: best_split(&left, true),
+            right: best_split(&right, false),
+        });
     }
     let mut points = Vec::new();
     let mut rows_with_edges = 0;
     for e in &edges {
         let mut any = false;
         for (s, sd) in [e.left, e.right].into_iter().flatten() {
-            points.push(FitPoint { x: s, y: e.z, sx: sd.max(p.min_edge_sigma_mm), sy: p.layer_z_sigma_mm });
+            points.push(FitPoint {
+                x: s,
+                y: e.z,
+                sx: sd.max(p.min_edge_sigma_mm),
+                sy: p.layer_z_sigma_mm,
+            });
             any = true;
         }
         rows_with_edges += usize::from(any);
     }
     if rows_with_edges < p.min_layers || points.len() < 6 {
-        return Err(NotFound::NotAPort(format!("edges in only {rows_with_edges} layers")));
+        return Err(NotFound::NotAPort(format!(
+            "edges in only {rows_with_edges} layers"
+        )));
     }
-    let prior = cfg.radius_mm.map(|r0| (r0, p.radius_prior_floor_mm + p.radius_prior_fraction * r0));
-    let ccfg = CircleFitConfig { radius_prior: prior, ..Default::default() };
-    let circle = fit_circle(&points, &ccfg).map_err(|e| NotFound::NotAPort(format!("the circle fit failed: {e:?}")))?;
+    let prior = cfg
+        .radius_mm
+        .map(|r0| (r0, p.radius_prior_floor_mm + p.radius_prior_fraction * r0));
+    let ccfg = CircleFitConfig {
+        radius_prior: prior,
+        ..Default::default()
+    };
+    let circle = fit_circle(&points, &ccfg)
+        .map_err(|e| NotFound::NotAPort(format!("the circle fit failed: {e:?}")))?;
     let unconstrained = if prior.is_some() {
-        fit_circle(&points, &CircleFitConfig { radius_prior: None, ..Default::default() }).ok().map(|f| f.circle.r)
+        fit_circle(
+            &points,
+            &CircleFitConfig {
+                radius_prior: None,
+                ..Default::default()
+            },
+        )
+        .ok()
+        .map(|f| f.circle.r)
     } else {
         None
     };
@@ -549,29 +647,51 @@ fn analyse(
     let dof = circle.dof.max(1);
     let red = circle.chi2 / dof as f64;
     if red > p.max_chi2_per_dof {
-        return Err(NotFound::NotAPort(format!("the edges are not a circle (chi2/dof {red:.1})")));
+        return Err(NotFound::NotAPort(format!(
+            "the edges are not a circle (chi2/dof {red:.1})"
+        )));
     }
     let n_out = circle.inlier.iter().filter(|u| !**u).count();
     if n_out as f64 > p.max_outlier_fraction * points.len() as f64 {
-        return Err(NotFound::NotAPort(format!("{n_out} of {} edge points are outliers", points.len())));
+        return Err(NotFound::NotAPort(format!(
+            "{n_out} of {} edge points are outliers",
+            points.len()
+        )));
     }
     if let Some(r0) = cfg.radius_mm {
         let tol = p.radius_tolerance_fraction * r0 + 1.0;
         for r in [Some(c.r), unconstrained].into_iter().flatten() {
             if (r - r0).abs() > tol {
-                return Err(NotFound::NotAPort(format!("its radius is {r:.1} mm, not {r0:.1} mm")));
+                return Err(NotFound::NotAPort(format!(
+                    "its radius is {r:.1} mm, not {r0:.1} mm"
+                )));
             }
         }
     }
     if !(c.r > 1.0) || c.r > 2000.0 {
-        return Err(NotFound::NotAPort(format!("implausible radius {:.1} mm", c.r)));
+        return Err(NotFound::NotAPort(format!(
+            "implausible radius {:.1} mm",
+            c.r
+        )));
     }
     let (zmin, zmax) = (rows[0].0, rows[rows.len() - 1].0);
     if c.cy - c.r < zmin || c.cy + c.r > zmax {
         return Err(NotFound::OutsideScannedHeights);
     }
-    let both_sides = circle.inlier.iter().zip(&points).filter(|(u, q)| **u && q.x < c.cx).count() >= 3
-        && circle.inlier.iter().zip(&points).filter(|(u, q)| **u && q.x > c.cx).count() >= 3;
+    let both_sides = circle
+        .inlier
+        .iter()
+        .zip(&points)
+        .filter(|(u, q)| **u && q.x < c.cx)
+        .count()
+        >= 3
+        && circle
+            .inlier
+            .iter()
+            .zip(&points)
+            .filter(|(u, q)| **u && q.x > c.cx)
+            .count()
+            >= 3;
     if !both_sides {
         return Err(NotFound::NotAPort("edges on one side only".into()));
     }
@@ -604,8 +724,9 @@ fn fit_reference(
     let (lo, hi) = r.window_deg;
     let center = (lo + hi) / 2.0;
     let half = (hi - lo) / 2.0;
-    let fit = fit_wall(scan, rows, grid, center, half, grow_deg)
-        .ok_or_else(|| LocateError::ReferenceNotFound("too few returns in the reference window".into()))?;
+    let fit = fit_wall(scan, rows, grid, center, half, grow_deg).ok_or_else(|| {
+        LocateError::ReferenceNotFound("too few returns in the reference window".into())
+    })?;
     let wall = Wall::from_fit(&fit);
     if fit.inliers < 20 || wall.sigma > 15.0 {
         return Err(LocateError::ReferenceNotFound(format!(
@@ -659,7 +780,11 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         }
     };
     let mut cands = Vec::new();
-    let dz = if rows.len() > 1 { (rows[rows.len() - 1].0 - rows[0].0) / (rows.len() - 1) as f64 } else { 1.0 };
+    let dz = if rows.len() > 1 {
+        (rows[rows.len() - 1].0 - rows[0].0) / (rows.len() - 1) as f64
+    } else {
+        1.0
+    };
     for comp in comps {
         let n_rows = comp.row_hi - comp.row_lo + 1;
         if n_rows < p.min_layers || comp.cells.len() < 4 {
@@ -682,12 +807,22 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         let width = 2.0 * comp.half_span_deg.to_radians() * wall_r;
         let height = n_rows as f64 * dz;
         if !(width.is_finite() && width > 0.3 * height && width < 3.0 * height + 6.0) {
-            note(&mut reason, NotFound::NotAPort(format!("its width {width:.0} mm does not match its height {height:.0} mm")));
+            note(
+                &mut reason,
+                NotFound::NotAPort(format!(
+                    "its width {width:.0} mm does not match its height {height:.0} mm"
+                )),
+            );
             continue;
         }
         if let Some(r0) = cfg.radius_mm {
             if height > 2.0 * r0 * 1.6 + 2.0 * dz || height + 2.0 * dz < 2.0 * r0 * 0.5 {
-                note(&mut reason, NotFound::NotAPort(format!("its height {height:.0} mm does not fit radius {r0} mm")));
+                note(
+                    &mut reason,
+                    NotFound::NotAPort(format!(
+                        "its height {height:.0} mm does not fit radius {r0} mm"
+                    )),
+                );
                 continue;
             }
         }
@@ -705,12 +840,20 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         return Err(LocateError::PortNotFound(NotFound::Ambiguous(found.len())));
     }
     let Some(f) = found.pop() else {
-        return Err(LocateError::PortNotFound(reason.unwrap_or(NotFound::NoCandidate)));
+        return Err(LocateError::PortNotFound(
+            reason.unwrap_or(NotFound::NoCandidate),
+        ));
     };
     Ok(to_location(scan, cfg, f, &rows, n_cands))
 }
 
-fn to_location(scan: &Scan, cfg: &LocateConfig, f: Found, rows: &[(f64, Vec<usize>)], n_cands: usize) -> Location {
+fn to_location(
+    scan: &Scan,
+    cfg: &LocateConfig,
+    f: Found,
+    rows: &[(f64, Vec<usize>)],
+    n_cands: usize,
+) -> Location {
     let sensor = &scan.sensor;
     let sign = sensor.direction.sign();
     let w = f.wall;
@@ -753,7 +896,10 @@ fn to_location(scan: &Scan, cfg: &LocateConfig, f: Found, rows: &[(f64, Vec<usiz
     let in_plane = {
         let m = nalgebra::Matrix2::new(cw[(0, 0)], cw[(0, 2)], cw[(2, 0)], cw[(2, 2)]);
         let s2 = sensor.position_sigma_mm.powi(2);
-        (m + nalgebra::Matrix2::identity() * s2).symmetric_eigen().eigenvalues.max()
+        (m + nalgebra::Matrix2::identity() * s2)
+            .symmetric_eigen()
+            .eigenvalues
+            .max()
     };
     let confidence = prob_within_ball(&cov, cfg.tolerance_mm);
 

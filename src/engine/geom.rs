@@ -19,7 +19,11 @@ impl Line {
     /// Normalises so that `c >= 0`: `n` then points from the origin to the line.
     pub fn facing_origin_out(self) -> Line {
         if self.c < 0.0 {
-            Line { nx: -self.nx, ny: -self.ny, c: -self.c }
+            Line {
+                nx: -self.nx,
+                ny: -self.ny,
+                c: -self.c,
+            }
         } else {
             self
         }
@@ -66,7 +70,11 @@ pub fn tls_line(pts: &[(f64, f64)], w: &[f64]) -> Option<Line> {
     if !(nx.is_finite() && ny.is_finite()) {
         return None;
     }
-    Some(Line { nx, ny, c: nx * mx + ny * my })
+    Some(Line {
+        nx,
+        ny,
+        c: nx * mx + ny * my,
+    })
 }
 
 pub fn median(v: &mut [f64]) -> f64 {
@@ -92,7 +100,12 @@ pub struct RobustLineConfig {
 
 impl Default for RobustLineConfig {
     fn default() -> Self {
-        RobustLineConfig { tukey_c: 4.685, min_sigma: 0.2, max_iterations: 30, tolerance: 1e-9 }
+        RobustLineConfig {
+            tukey_c: 4.685,
+            min_sigma: 0.2,
+            max_iterations: 30,
+            tolerance: 1e-9,
+        }
     }
 }
 
@@ -118,9 +131,17 @@ pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit
             if len < 1e-6 {
                 continue;
             }
-            let l = Line { nx: -dy / len, ny: dx / len, c: (-dy * p.0 + dx * p.1) / len };
+            let l = Line {
+                nx: -dy / len,
+                ny: dx / len,
+                c: (-dy * p.0 + dx * p.1) / len,
+            };
             res.clear();
-            res.extend(pts.iter().step_by(stride).map(|&(x, y)| l.signed_distance(x, y).powi(2)));
+            res.extend(
+                pts.iter()
+                    .step_by(stride)
+                    .map(|&(x, y)| l.signed_distance(x, y).powi(2)),
+            );
             let med = median(&mut res);
             if best.as_ref().is_none_or(|(m, _)| med < *m) {
                 best = Some((med, l));
@@ -133,7 +154,12 @@ pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit
 }
 
 /// Iteratively reweighted TLS (Tukey's biweight) from a given start line and scale.
-pub fn robust_line_from(pts: &[(f64, f64)], start: Line, sigma0: f64, cfg: &RobustLineConfig) -> Option<LineFit> {
+pub fn robust_line_from(
+    pts: &[(f64, f64)],
+    start: Line,
+    sigma0: f64,
+    cfg: &RobustLineConfig,
+) -> Option<LineFit> {
     let n = pts.len();
     if n < 3 {
         return None;
@@ -149,11 +175,19 @@ pub fn robust_line_from(pts: &[(f64, f64)], start: Line, sigma0: f64, cfg: &Robu
         let cut = cfg.tukey_c * sigma;
         for (wi, &(x, y)) in w.iter_mut().zip(pts) {
             let u = line.signed_distance(x, y) / cut;
-            *wi = if u.abs() < 1.0 { (1.0 - u * u).powi(2) } else { 0.0 };
+            *wi = if u.abs() < 1.0 {
+                (1.0 - u * u).powi(2)
+            } else {
+                0.0
+            };
         }
         let Some(new) = tls_line(pts, &w) else { break };
         let new = if new.nx * line.nx + new.ny * line.ny < 0.0 {
-            Line { nx: -new.nx, ny: -new.ny, c: -new.c }
+            Line {
+                nx: -new.nx,
+                ny: -new.ny,
+                c: -new.c,
+            }
         } else {
             new
         };
@@ -202,7 +236,16 @@ pub fn robust_line_from(pts: &[(f64, f64)], start: Line, sigma0: f64, cfg: &Robu
     let var_angle = s2 * sw / det;
     let var_c = s2 * stt / det;
     let cov_angle_c = s2 * st / det;
-    Some(LineFit { line, sigma, inliers, var_angle, var_c, cov_angle_c, iterations, converged })
+    Some(LineFit {
+        line,
+        sigma,
+        inliers,
+        var_angle,
+        var_c,
+        cov_angle_c,
+        iterations,
+        converged,
+    })
 }
 
 /// A circle in a 2D frame.
@@ -221,7 +264,9 @@ pub fn taubin(pts: &[(f64, f64)]) -> Option<Circle> {
         return None;
     }
     let nf = n as f64;
-    let (mx, my) = pts.iter().fold((0.0, 0.0), |(a, b), &(x, y)| (a + x, b + y));
+    let (mx, my) = pts
+        .iter()
+        .fold((0.0, 0.0), |(a, b), &(x, y)| (a + x, b + y));
     let (mx, my) = (mx / nf, my / nf);
     let (mut mxx, mut myy, mut mxy, mut mxz, mut myz, mut mzz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for &(x, y) in pts {
@@ -274,7 +319,11 @@ pub fn taubin(pts: &[(f64, f64)]) -> Option<Circle> {
     let cx = (mxz * (myy - x) - myz * mxy) / det / 2.0;
     let cy = (myz * (mxx - x) - mxz * mxy) / det / 2.0;
     let r = (cx * cx + cy * cy + mz).sqrt();
-    let c = Circle { cx: cx + mx, cy: cy + my, r };
+    let c = Circle {
+        cx: cx + mx,
+        cy: cy + my,
+        r,
+    };
     (c.cx.is_finite() && c.cy.is_finite() && c.r.is_finite()).then_some(c)
 }
 
@@ -403,7 +452,11 @@ fn lm(
                 lambda *= 10.0;
                 continue;
             };
-            let cand = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
+            let cand = Circle {
+                cx: c.cx + step[0],
+                cy: c.cy + step[1],
+                r: c.r + step[2],
+            };
             let fc = cost(&cand);
             if fc.is_finite() && fc <= f {
                 let small = step.iter().map(|s| s.abs()).fold(0.0, f64::max) < cfg.tolerance;
@@ -459,9 +512,17 @@ pub fn fit_circle(pts: &[FitPoint], cfg: &CircleFitConfig) -> Result<CircleFit, 
             .iter()
             .map(|p| ((p.x - c.cx).hypot(p.y - c.cy) - c.r) / point_sigma2(p, &c).sqrt())
             .collect();
-        let mut absz: Vec<f64> = z.iter().zip(&use_pt).filter(|(_, u)| **u).map(|(v, _)| v.abs()).collect();
+        let mut absz: Vec<f64> = z
+            .iter()
+            .zip(&use_pt)
+            .filter(|(_, u)| **u)
+            .map(|(v, _)| v.abs())
+            .collect();
         let scale = (1.4826 * median(&mut absz)).max(1.0);
-        let new_use: Vec<bool> = z.iter().map(|v| v.abs() <= cfg.reject_sigmas * scale).collect();
+        let new_use: Vec<bool> = z
+            .iter()
+            .map(|v| v.abs() <= cfg.reject_sigmas * scale)
+            .collect();
         let last = round == cfg.max_reject_rounds || new_use == use_pt;
         if last || new_use.iter().filter(|u| **u).count() < 5 {
             let red = if dof > 0 { chi2 / dof as f64 } else { 1.0 };
@@ -526,7 +587,14 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_distr::{Distribution, Normal};
 
-    fn circle_points(c: Circle, from: f64, to: f64, n: usize, noise: f64, seed: u64) -> Vec<FitPoint> {
+    fn circle_points(
+        c: Circle,
+        from: f64,
+        to: f64,
+        n: usize,
+        noise: f64,
+        seed: u64,
+    ) -> Vec<FitPoint> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let g = Normal::new(0.0, noise.max(1e-12)).unwrap();
         (0..n)
@@ -546,31 +614,95 @@ mod tests {
     fn recovers_known_circles_full_and_partial() {
         // (circle, arc from, arc to, noise, tolerance on centre)
         let cases = [
-            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, 0.0, 6.2, 0.0, 1e-7),
-            (Circle { cx: -50.0, cy: 10.0, r: 5.0 }, 0.0, 6.2, 0.01, 0.01),
-            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, 0.3, 2.0, 0.0, 1e-6), // quarter arc
-            (Circle { cx: 3.0, cy: 170.0, r: 20.0 }, -0.8, 0.8, 0.05, 0.5), // short noisy arc
-            (Circle { cx: 1000.0, cy: -3.0, r: 150.0 }, 1.0, 4.0, 0.2, 0.3),
+            (
+                Circle {
+                    cx: 3.0,
+                    cy: 170.0,
+                    r: 20.0,
+                },
+                0.0,
+                6.2,
+                0.0,
+                1e-7,
+            ),
+            (
+                Circle {
+                    cx: -50.0,
+                    cy: 10.0,
+                    r: 5.0,
+                },
+                0.0,
+                6.2,
+                0.01,
+                0.01,
+            ),
+            (
+                Circle {
+                    cx: 3.0,
+                    cy: 170.0,
+                    r: 20.0,
+                },
+                0.3,
+                2.0,
+                0.0,
+                1e-6,
+            ), // quarter arc
+            (
+                Circle {
+                    cx: 3.0,
+                    cy: 170.0,
+                    r: 20.0,
+                },
+                -0.8,
+                0.8,
+                0.05,
+                0.5,
+            ), // short noisy arc
+            (
+                Circle {
+                    cx: 1000.0,
+                    cy: -3.0,
+                    r: 150.0,
+                },
+                1.0,
+                4.0,
+                0.2,
+                0.3,
+            ),
         ];
         for (k, (c, a, b, noise, tol)) in cases.into_iter().enumerate() {
             let pts = circle_points(c, a, b, 40, noise, k as u64);
             let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, p.y)).collect();
             let t = taubin(&xy).unwrap();
-            assert!((t.cx - c.cx).hypot(t.cy - c.cy) < 10.0 * tol.max(1e-3), "taubin case {k}: {t:?}");
+            assert!(
+                (t.cx - c.cx).hypot(t.cy - c.cy) < 10.0 * tol.max(1e-3),
+                "taubin case {k}: {t:?}"
+            );
             let f = fit_circle(&pts, &CircleFitConfig::default()).unwrap();
             let e = (f.circle.cx - c.cx).hypot(f.circle.cy - c.cy);
             assert!(e < tol, "case {k}: {:?} err {e}", f.circle);
-            assert!((f.circle.r - c.r).abs() < tol * 2.0, "case {k}: r {}", f.circle.r);
+            assert!(
+                (f.circle.r - c.r).abs() < tol * 2.0,
+                "case {k}: r {}",
+                f.circle.r
+            );
         }
     }
 
     #[test]
     fn radius_prior_and_outliers() {
-        let c = Circle { cx: 0.0, cy: 0.0, r: 20.0 };
+        let c = Circle {
+            cx: 0.0,
+            cy: 0.0,
+            r: 20.0,
+        };
         let mut pts = circle_points(c, 0.0, 6.2, 30, 0.1, 9);
         pts[3].x += 8.0; // a gross outlier
         pts[17].y -= 6.0;
-        let cfg = CircleFitConfig { radius_prior: Some((20.0, 0.5)), ..Default::default() };
+        let cfg = CircleFitConfig {
+            radius_prior: Some((20.0, 0.5)),
+            ..Default::default()
+        };
         let f = fit_circle(&pts, &cfg).unwrap();
         assert!(!f.inlier[3] && !f.inlier[17], "outliers must be rejected");
         assert!(f.circle.cx.hypot(f.circle.cy) < 0.1, "{:?}", f.circle);
@@ -580,11 +712,22 @@ mod tests {
     #[test]
     fn covariance_is_honest() {
         // Over many noisy fits, the spread of the centre matches the stated sigma.
-        let c = Circle { cx: 0.0, cy: 0.0, r: 20.0 };
+        let c = Circle {
+            cx: 0.0,
+            cy: 0.0,
+            r: 20.0,
+        };
         let mut zs = Vec::new();
         for seed in 0..300 {
             let pts = circle_points(c, 0.0, 6.2, 24, 0.5, 100 + seed);
-            let f = fit_circle(&pts, &CircleFitConfig { max_reject_rounds: 0, ..Default::default() }).unwrap();
+            let f = fit_circle(
+                &pts,
+                &CircleFitConfig {
+                    max_reject_rounds: 0,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
             zs.push(f.circle.cx / f.cov[0][0].sqrt());
         }
         let var = zs.iter().map(|z| z * z).sum::<f64>() / zs.len() as f64;

@@ -18,12 +18,20 @@ pub struct ErrorMetrics {
 /// plane (the paper's x-z plane: the normal component is dropped);
 /// MAE = mean |v_i|, MSE = mean v_i^2, RMSE = sqrt(MSE). `rmse_3d_mm` uses the
 /// full 3D distance.
-pub fn error_metrics(centres: &[[f64; 3]], normal: [f64; 3], truth: [f64; 3]) -> Option<ErrorMetrics> {
+pub fn error_metrics(
+    centres: &[[f64; 3]],
+    normal: [f64; 3],
+    truth: [f64; 3],
+) -> Option<ErrorMetrics> {
     if centres.is_empty() {
         return None;
     }
     let n = Vector3::from(normal);
-    let n = if n.norm() > 0.0 { n.normalize() } else { Vector3::y() };
+    let n = if n.norm() > 0.0 {
+        n.normalize()
+    } else {
+        Vector3::y()
+    };
     let t = Vector3::from(truth);
     let per: Vec<(f64, f64)> = centres
         .iter()
@@ -37,7 +45,13 @@ pub fn error_metrics(centres: &[[f64; 3]], normal: [f64; 3], truth: [f64; 3]) ->
     let mae = per.iter().map(|p| p.0.abs()).sum::<f64>() / k;
     let mse = per.iter().map(|p| p.0 * p.0).sum::<f64>() / k;
     let mse3 = per.iter().map(|p| p.1 * p.1).sum::<f64>() / k;
-    Some(ErrorMetrics { mae_mm: mae, mse_mm2: mse, rmse_mm: mse.sqrt(), rmse_3d_mm: mse3.sqrt(), per_position: per })
+    Some(ErrorMetrics {
+        mae_mm: mae,
+        mse_mm2: mse,
+        rmse_mm: mse.sqrt(),
+        rmse_3d_mm: mse3.sqrt(),
+        per_position: per,
+    })
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -60,7 +74,11 @@ fn floor_inverse(c: &Matrix3<f64>) -> Matrix3<f64> {
 /// Inverse-covariance weighted mean of several located centres. When they
 /// disagree more than their covariances allow, the covariance is inflated by
 /// the reduced chi-square, so the fused confidence stays honest.
-pub fn fuse(items: &[([f64; 3], Matrix3<f64>)], normal: [f64; 3], tolerance_mm: f64) -> Option<Fused> {
+pub fn fuse(
+    items: &[([f64; 3], Matrix3<f64>)],
+    normal: [f64; 3],
+    tolerance_mm: f64,
+) -> Option<Fused> {
     if items.is_empty() {
         return None;
     }
@@ -83,7 +101,11 @@ pub fn fuse(items: &[([f64; 3], Matrix3<f64>)], normal: [f64; 3], tolerance_mm: 
         cov *= chi2 / dof as f64;
     }
     let n = Vector3::from(normal);
-    let n = if n.norm() > 0.0 { n.normalize() } else { Vector3::y() };
+    let n = if n.norm() > 0.0 {
+        n.normalize()
+    } else {
+        Vector3::y()
+    };
     let p = Matrix3::identity() - n * n.transpose();
     let in_plane = p * cov * p;
     let unc = in_plane.symmetric_eigen().eigenvalues.max().max(0.0).sqrt();
@@ -105,16 +127,26 @@ mod tests {
     fn paper_figures_by_the_formulas() {
         // The paper's three centres against (305, 0, 170): in the x-z plane
         // (normal +y) the errors are |(2.5846, 1)|, |(7.8808, 1)|, |(0.3776, 1)|.
-        let c = [[307.5846, 9.8332, 171.0], [312.8808, 8.2293, 171.0], [305.3776, 9.4684, 171.0]];
+        let c = [
+            [307.5846, 9.8332, 171.0],
+            [312.8808, 8.2293, 171.0],
+            [305.3776, 9.4684, 171.0],
+        ];
         let m = error_metrics(&c, [0.0, 1.0, 0.0], [305.0, 0.0, 170.0]).unwrap();
-        let v: Vec<f64> = [(2.5846f64, 1.0f64), (7.8808, 1.0), (0.3776, 1.0)].iter().map(|(a, b)| a.hypot(*b)).collect();
+        let v: Vec<f64> = [(2.5846f64, 1.0f64), (7.8808, 1.0), (0.3776, 1.0)]
+            .iter()
+            .map(|(a, b)| a.hypot(*b))
+            .collect();
         let mae = v.iter().sum::<f64>() / 3.0;
         let mse = v.iter().map(|x| x * x).sum::<f64>() / 3.0;
         assert!((m.mae_mm - mae).abs() < 1e-9);
         assert!((m.mse_mm2 - mse).abs() < 1e-9);
         assert!((m.rmse_mm - mse.sqrt()).abs() < 1e-9);
         // The paper's own MAE 3.9281 and RMSE 4.8966 are of this size.
-        assert!((m.mae_mm - 3.93).abs() < 0.6 && (m.rmse_mm - 4.90).abs() < 0.6, "{m:?}");
+        assert!(
+            (m.mae_mm - 3.93).abs() < 0.6 && (m.rmse_mm - 4.90).abs() < 0.6,
+            "{m:?}"
+        );
         assert!(m.rmse_3d_mm > m.rmse_mm);
     }
 
@@ -123,9 +155,21 @@ mod tests {
         let a = ([0.0, 0.0, 0.0], Matrix3::identity() * 0.01);
         let b = ([1.0, 0.0, 0.0], Matrix3::identity() * 1.0);
         let f = fuse(&[a, b], [0.0, 1.0, 0.0], 1.0).unwrap();
-        assert!(f.center_mm[0] > 0.0 && f.center_mm[0] < 0.05, "{:?}", f.center_mm);
+        assert!(
+            f.center_mm[0] > 0.0 && f.center_mm[0] < 0.05,
+            "{:?}",
+            f.center_mm
+        );
         // consistent inputs: no inflation, the fused sigma is below the best input
-        let f2 = fuse(&[([0.0; 3], Matrix3::identity() * 0.04), ([0.01, 0.0, 0.0], Matrix3::identity() * 0.04)], [0.0, 1.0, 0.0], 1.0).unwrap();
+        let f2 = fuse(
+            &[
+                ([0.0; 3], Matrix3::identity() * 0.04),
+                ([0.01, 0.0, 0.0], Matrix3::identity() * 0.04),
+            ],
+            [0.0, 1.0, 0.0],
+            1.0,
+        )
+        .unwrap();
         assert!(f2.uncertainty_mm < 0.2 && f2.uncertainty_mm > 0.13);
     }
 }

@@ -177,11 +177,22 @@ impl std::fmt::Display for NotFound {
         match self {
             NotFound::NoCandidate => write!(f, "no hole in a wall was seen in the scan"),
             NotFound::OutsideScannedHeights => {
-                write!(f, "a hole was seen, but its top or bottom lies outside the scanned heights")
+                write!(
+                    f,
+                    "a hole was seen, but its top or bottom lies outside the scanned heights"
+                )
             }
-            NotFound::OutsideWindow => write!(f, "a hole was seen, but it is not wholly inside the port window"),
-            NotFound::NotAPort(why) => write!(f, "a hole was seen, but it is not a round port: {why}"),
-            NotFound::Ambiguous(n) => write!(f, "{n} port-like holes were seen; give a port window to choose"),
+            NotFound::OutsideWindow => write!(
+                f,
+                "a hole was seen, but it is not wholly inside the port window"
+            ),
+            NotFound::NotAPort(why) => {
+                write!(f, "a hole was seen, but it is not a round port: {why}")
+            }
+            NotFound::Ambiguous(n) => write!(
+                f,
+                "{n} port-like holes were seen; give a port window to choose"
+            ),
             NotFound::TooFewLayers => write!(f, "too few layers to see a port"),
             NotFound::NoEdges => write!(f, "the edge screening found no pair of target sections"),
         }
@@ -192,7 +203,10 @@ impl std::fmt::Display for NotFound {
 pub enum LocateError {
     InvalidScan(ScanError),
     /// An option of the request that cannot work (path below the request root).
-    InvalidConfig { path: String, message: String },
+    InvalidConfig {
+        path: String,
+        message: String,
+    },
     PortNotFound(NotFound),
     ReferenceNotFound(String),
 }
@@ -212,7 +226,10 @@ impl std::error::Error for LocateError {}
 
 fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
     let bad = |path: &str, message: &str| {
-        Err(LocateError::InvalidConfig { path: path.to_string(), message: message.to_string() })
+        Err(LocateError::InvalidConfig {
+            path: path.to_string(),
+            message: message.to_string(),
+        })
     };
     if !(cfg.tolerance_mm.is_finite() && cfg.tolerance_mm > 0.0 && cfg.tolerance_mm <= 1000.0) {
         return bad("/tolerance_mm", "must be a number in (0, 1000]");
@@ -222,15 +239,27 @@ fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
             return bad("/port/radius_mm", "must be a number in (0.5, 2000]");
         }
     }
-    let window_ok = |(a, b): (f64, f64)| a.is_finite() && b.is_finite() && (0.0..=360.0).contains(&a) && (0.0..=360.0).contains(&b) && b - a >= 2.0;
+    let window_ok = |(a, b): (f64, f64)| {
+        a.is_finite()
+            && b.is_finite()
+            && (0.0..=360.0).contains(&a)
+            && (0.0..=360.0).contains(&b)
+            && b - a >= 2.0
+    };
     if let Some(w) = cfg.window_deg {
         if !window_ok(w) {
-            return bad("/port/window_deg", "must be [lo, hi] with 0 <= lo, hi <= 360 and hi - lo >= 2");
+            return bad(
+                "/port/window_deg",
+                "must be [lo, hi] with 0 <= lo, hi <= 360 and hi - lo >= 2",
+            );
         }
     }
     if let Some(r) = cfg.reference {
         if !window_ok(r.window_deg) {
-            return bad("/reference/window_deg", "must be [lo, hi] with 0 <= lo, hi <= 360 and hi - lo >= 2");
+            return bad(
+                "/reference/window_deg",
+                "must be [lo, hi] with 0 <= lo, hi <= 360 and hi - lo >= 2",
+            );
         }
         if !(r.ideal_deg.is_finite() && (0.0..=360.0).contains(&r.ideal_deg)) {
             return bad("/reference/ideal_deg", "must be an angle in [0, 360]");
@@ -245,10 +274,17 @@ fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
 /// Locates the port. Validates the scan and the configuration itself, so it
 /// never panics on any input: every outcome is a value.
 pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> {
-    scan.validate(&cfg.limits).map_err(LocateError::InvalidScan)?;
+    scan.validate(&cfg.limits)
+        .map_err(LocateError::InvalidScan)?;
     check_config(cfg)?;
     match cfg.method {
-        Method::Paper => paper::locate(scan, cfg.window_deg, cfg.reference, cfg.tolerance_mm, &cfg.paper),
+        Method::Paper => paper::locate(
+            scan,
+            cfg.window_deg,
+            cfg.reference,
+            cfg.tolerance_mm,
+            &cfg.paper,
+        ),
         Method::Fit => fit::locate(scan, cfg),
     }
 }

@@ -9,7 +9,9 @@ use super::prob::prob_within_ball;
 use super::scan::{group_by_height, Scan};
 use super::spline::CubicSpline;
 use super::transform::{corrected_yaw, polar_point, sensor_to_world, world_bearing_deg, wrap180};
-use super::{EdgePoint, LocateError, Location, Method, NotFound, PaperDiagnostics, Reference, TargetSection};
+use super::{
+    EdgePoint, LocateError, Location, Method, NotFound, PaperDiagnostics, Reference, TargetSection,
+};
 use nalgebra::{Matrix3, Vector3};
 
 /// The paper method's tunables. The defaults are the paper's.
@@ -27,18 +29,33 @@ pub struct PaperParams {
 
 impl Default for PaperParams {
     fn default() -> Self {
-        PaperParams { jump_mm: 15.0, flat_mm: 10.0, rotation: 0, margin_deg: 3.0 }
+        PaperParams {
+            jump_mm: 15.0,
+            flat_mm: 10.0,
+            rotation: 0,
+            margin_deg: 3.0,
+        }
     }
 }
 
 /// The peer's (and the paper rig's) default windows, used when none is given.
 pub const DEFAULT_WINDOW_DEG: (f64, f64) = (152.0, 208.0);
-pub const DEFAULT_REFERENCE: Reference = Reference { window_deg: (170.0, 190.0), ideal_deg: 180.0 };
+pub const DEFAULT_REFERENCE: Reference = Reference {
+    window_deg: (170.0, 190.0),
+    ideal_deg: 180.0,
+};
 
 /// Spline through one rotation's valid samples inside `[lo - m, hi + m]`,
 /// evaluated at `nodes`. Equal angles keep their first sample, as numpy's
 /// `unique`. `None` with fewer than 4 samples.
-fn resample(scan: &Scan, rot: usize, lo: f64, hi: f64, margin: f64, nodes: &[f64]) -> Option<Vec<f64>> {
+fn resample(
+    scan: &Scan,
+    rot: usize,
+    lo: f64,
+    hi: f64,
+    margin: f64,
+    nodes: &[f64],
+) -> Option<Vec<f64>> {
     let r = &scan.rotations[rot];
     let mut pts: Vec<(f64, f64, usize)> = (0..r.len())
         .filter_map(|i| {
@@ -86,10 +103,16 @@ pub fn locate(
     let reference = reference.unwrap_or(DEFAULT_REFERENCE);
     let groups = group_by_height(&scan.rotations);
     let zs: Vec<f64> = groups.iter().map(|g| g.0).collect();
-    let picked: Vec<usize> = groups.iter().map(|(_, v)| v[p.rotation.min(v.len() - 1)]).collect();
+    let picked: Vec<usize> = groups
+        .iter()
+        .map(|(_, v)| v[p.rotation.min(v.len() - 1)])
+        .collect();
     let wn = nodes(lo, hi, 1.0);
     // Matrix W: one row of spline values per layer (None: too few samples).
-    let w: Vec<Option<Vec<f64>>> = picked.iter().map(|&r| resample(scan, r, lo, hi, p.margin_deg, &wn)).collect();
+    let w: Vec<Option<Vec<f64>>> = picked
+        .iter()
+        .map(|&r| resample(scan, r, lo, hi, p.margin_deg, &wn))
+        .collect();
     let n_layers = w.len();
     let n_nodes = wn.len();
     if n_layers < 3 || n_nodes < 3 {
@@ -97,11 +120,15 @@ pub fn locate(
     }
     let is_hole = |i: usize, j: usize, n: usize| -> bool {
         // eq. (2) for n = 1; for n > 1 the jump in at j and the jump out after j + n - 1
-        w[i].as_ref().is_some_and(|row| row[j] - row[j - 1] > p.jump_mm && row[j + n - 1] - row[j + n] > p.jump_mm)
+        w[i].as_ref().is_some_and(|row| {
+            row[j] - row[j - 1] > p.jump_mm && row[j + n - 1] - row[j + n] > p.jump_mm
+        })
     };
     let is_flat = |k: usize, j: usize| -> bool {
         // eq. (4)/(5), read as |.| < flat: the adjacent layer "does not change drastically"
-        w[k].as_ref().is_some_and(|row| (row[j] - row[j - 1]).abs() < p.flat_mm && (row[j] - row[j + 1]).abs() < p.flat_mm)
+        w[k].as_ref().is_some_and(|row| {
+            (row[j] - row[j - 1]).abs() < p.flat_mm && (row[j] - row[j + 1]).abs() < p.flat_mm
+        })
     };
     // Rounds of 1, 2, 3 and 4 points in the hole; each side keeps its first hit.
     let mut bottom: Option<Hit> = None;
@@ -114,7 +141,11 @@ pub fn locate(
             if slot.is_some() {
                 continue;
             }
-            let order: Vec<usize> = if upward { (1..n_layers).collect() } else { (0..n_layers - 1).rev().collect() };
+            let order: Vec<usize> = if upward {
+                (1..n_layers).collect()
+            } else {
+                (0..n_layers - 1).rev().collect()
+            };
             'layers: for i in order {
                 let k = if upward { i - 1 } else { i + 1 };
                 for j in 1..n_nodes - n {
@@ -155,23 +186,29 @@ pub fn locate(
             t.k
         }
     } else {
-        (0..n_layers).min_by(|&x, &y| (zs[x] - h).abs().total_cmp(&(zs[y] - h).abs())).unwrap()
+        (0..n_layers)
+            .min_by(|&x, &y| (zs[x] - h).abs().total_cmp(&(zs[y] - h).abs()))
+            .unwrap()
     };
     let sn = nodes(rlo, rhi, 0.25);
-    let s = resample(scan, picked[ref_layer], rlo, rhi, p.margin_deg, &sn)
-        .ok_or(LocateError::ReferenceNotFound("too few returns in the reference window".into()))?;
+    let s = resample(scan, picked[ref_layer], rlo, rhi, p.margin_deg, &sn).ok_or(
+        LocateError::ReferenceNotFound("too few returns in the reference window".into()),
+    )?;
     let (imin, _) = s
         .iter()
         .enumerate()
         .min_by(|a, b| a.1.total_cmp(b.1))
-        .ok_or(LocateError::ReferenceNotFound("empty reference window".into()))?;
+        .ok_or(LocateError::ReferenceNotFound(
+            "empty reference window".into(),
+        ))?;
     let beta = sn[imin];
     let dir = scan.sensor.direction;
     let yaw = corrected_yaw(dir, scan.sensor.yaw_deg, beta, reference.ideal_deg);
 
     // eq. (10): M = Trans(Xa, Ya, H) Rot(Z, yaw) [Ka Kd 0 1]^T
     let to_world = |a: f64, d: f64, z: f64| {
-        let m = sensor_to_world(scan.sensor.x_mm, scan.sensor.y_mm, z, yaw) * polar_point(dir, a, d);
+        let m =
+            sensor_to_world(scan.sensor.x_mm, scan.sensor.y_mm, z, yaw) * polar_point(dir, a, d);
         Vector3::new(m.x, m.y, m.z)
     };
     let c = to_world(pa, pd, h);
@@ -185,19 +222,30 @@ pub fn locate(
     // The paper gives no error model. This one counts what the method
     // quantises: the 1° nodes (two points averaged), the layer step at each
     // target section, and the spread of the reference minimum.
-    let dz = if n_layers > 1 { (zs[n_layers - 1] - zs[0]) / (n_layers - 1) as f64 } else { 2.0 };
+    let dz = if n_layers > 1 {
+        (zs[n_layers - 1] - zs[0]) / (n_layers - 1) as f64
+    } else {
+        2.0
+    };
     let node_mm = pd * 1f64.to_radians();
     let noise = row_noise(&w).max(0.25);
     // angles whose spline value is within 2 noise sigmas of the minimum
     let smin = s[imin];
-    let flat: Vec<f64> = sn.iter().zip(&s).filter(|(_, v)| **v <= smin + 2.0 * noise).map(|(a, _)| *a).collect();
+    let flat: Vec<f64> = sn
+        .iter()
+        .zip(&s)
+        .filter(|(_, v)| **v <= smin + 2.0 * noise)
+        .map(|(a, _)| *a)
+        .collect();
     let beta_sd = ((flat.last().unwrap() - flat[0]) / 12f64.sqrt()).max(0.25 / 12f64.sqrt());
     let lateral_var = node_mm * node_mm / 24.0 + (pd * beta_sd.to_radians()).powi(2);
     let z_var = dz * dz / 24.0;
     let depth_var = noise * noise / 2.0;
     let tangent = Vector3::new(-normal.y, normal.x, 0.0);
     let basis = Matrix3::from_columns(&[tangent, normal, Vector3::z()]);
-    let cov = basis * Matrix3::from_diagonal(&Vector3::new(lateral_var, depth_var, z_var)) * basis.transpose();
+    let cov = basis
+        * Matrix3::from_diagonal(&Vector3::new(lateral_var, depth_var, z_var))
+        * basis.transpose();
     let uncertainty = lateral_var.max(z_var).sqrt();
     let confidence = prob_within_ball(&cov, tolerance_mm);
     let section = |hit: &Hit, (a, d, z): (f64, f64, f64)| TargetSection {

@@ -53,7 +53,8 @@ pub fn prob_within_ball(cov: &nalgebra::Matrix3<f64>, t: f64) -> f64 {
             let u = [st * phi.cos(), st * phi.sin(), ct];
             let q = u[0] * u[0] / lam[0] + u[1] * u[1] / lam[1] + u[2] * u[2] / lam[2];
             let tt = t * q.sqrt();
-            let radial = q.powf(-1.5) * (sq_pi_2 * libm::erf(tt / 2f64.sqrt()) - tt * (-tt * tt / 2.0).exp());
+            let radial = q.powf(-1.5)
+                * (sq_pi_2 * libm::erf(tt / 2f64.sqrt()) - tt * (-tt * tt / 2.0).exp());
             total += wt * (2.0 * std::f64::consts::PI / n_phi as f64) * radial;
         }
     }
@@ -70,7 +71,8 @@ mod tests {
         // For an isotropic Gaussian, P(|e| <= t) is the chi distribution with 3 dof.
         for &(s, t) in &[(1.0, 1.0), (1.0, 2.0), (0.5, 0.3), (2.0, 5.0)] {
             let x = t / s;
-            let want = libm::erf(x / 2f64.sqrt()) - (2.0 / std::f64::consts::PI).sqrt() * x * (-x * x / 2.0).exp();
+            let want = libm::erf(x / 2f64.sqrt())
+                - (2.0 / std::f64::consts::PI).sqrt() * x * (-x * x / 2.0).exp();
             let got = prob_within_ball(&(Matrix3::identity() * (s * s)), t);
             assert!((got - want).abs() < 1e-6, "s={s} t={t}: {got} vs {want}");
         }

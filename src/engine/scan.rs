@@ -150,10 +150,16 @@ impl Scan {
             }
         }
         if !(s.tilt_sigma_deg.is_finite() && (0.0..=10.0).contains(&s.tilt_sigma_deg)) {
-            return Err(ScanError::at(&["sensor", "tilt_sigma_deg"], "must be between 0 and 10"));
+            return Err(ScanError::at(
+                &["sensor", "tilt_sigma_deg"],
+                "must be between 0 and 10",
+            ));
         }
         if !(s.position_sigma_mm.is_finite() && (0.0..=100.0).contains(&s.position_sigma_mm)) {
-            return Err(ScanError::at(&["sensor", "position_sigma_mm"], "must be between 0 and 100"));
+            return Err(ScanError::at(
+                &["sensor", "position_sigma_mm"],
+                "must be between 0 and 100",
+            ));
         }
         if self.rotations.is_empty() {
             return Err(ScanError::at(&["layers"], "must hold at least one layer"));
@@ -161,16 +167,26 @@ impl Scan {
         if self.rotations.len() > limits.max_layers {
             return Err(ScanError::at(
                 &["layers"],
-                format!("holds {} layers; the limit is {}", self.rotations.len(), limits.max_layers),
+                format!(
+                    "holds {} layers; the limit is {}",
+                    self.rotations.len(),
+                    limits.max_layers
+                ),
             ));
         }
         for (li, r) in self.rotations.iter().enumerate() {
             let l = li.to_string();
             if !r.z_mm.is_finite() || r.z_mm.abs() > 1e7 {
-                return Err(ScanError::at(&["layers", &l, "z_mm"], "must be a finite number"));
+                return Err(ScanError::at(
+                    &["layers", &l, "z_mm"],
+                    "must be a finite number",
+                ));
             }
             if r.angle_deg.is_empty() {
-                return Err(ScanError::at(&["layers", &l, "angle_deg"], "must hold at least one sample"));
+                return Err(ScanError::at(
+                    &["layers", &l, "angle_deg"],
+                    "must hold at least one sample",
+                ));
             }
             if r.angle_deg.len() > limits.max_samples_per_rotation {
                 return Err(ScanError::at(
@@ -196,7 +212,11 @@ impl Scan {
                 if q.len() != r.angle_deg.len() {
                     return Err(ScanError::at(
                         &["layers", &l, "quality"],
-                        format!("holds {} values but angle_deg holds {}", q.len(), r.angle_deg.len()),
+                        format!(
+                            "holds {} values but angle_deg holds {}",
+                            q.len(),
+                            r.angle_deg.len()
+                        ),
                     ));
                 }
             }
@@ -232,7 +252,12 @@ impl Scan {
 /// one layer.
 pub fn group_by_height(rotations: &[Rotation]) -> Vec<(f64, Vec<usize>)> {
     let mut idx: Vec<usize> = (0..rotations.len()).collect();
-    idx.sort_by(|&a, &b| rotations[a].z_mm.total_cmp(&rotations[b].z_mm).then(a.cmp(&b)));
+    idx.sort_by(|&a, &b| {
+        rotations[a]
+            .z_mm
+            .total_cmp(&rotations[b].z_mm)
+            .then(a.cmp(&b))
+    });
     let mut out: Vec<(f64, Vec<usize>)> = Vec::new();
     for i in idx {
         let z = rotations[i].z_mm;
@@ -249,7 +274,12 @@ mod tests {
     use super::*;
 
     fn rot(z: f64, a: Vec<f64>, d: Vec<f64>) -> Rotation {
-        Rotation { z_mm: z, angle_deg: a, distance_mm: d, quality: None }
+        Rotation {
+            z_mm: z,
+            angle_deg: a,
+            distance_mm: d,
+            quality: None,
+        }
     }
 
     #[test]
@@ -260,13 +290,55 @@ mod tests {
         };
         assert!(good.validate(&ScanLimits::default()).is_ok());
         let cases: Vec<(Scan, &str)> = vec![
-            (Scan { rotations: vec![], ..good.clone() }, "layers"),
-            (Scan { rotations: vec![rot(1.0, vec![1.0], vec![1.0, 2.0])], ..good.clone() }, "layers/0/distance_mm"),
-            (Scan { rotations: vec![rot(f64::NAN, vec![1.0], vec![1.0])], ..good.clone() }, "layers/0/z_mm"),
-            (Scan { rotations: vec![rot(1.0, vec![1.0, 400.0], vec![1.0, 1.0])], ..good.clone() }, "layers/0/angle_deg/1"),
-            (Scan { rotations: vec![rot(1.0, vec![1.0, 4.0], vec![1.0, -1.0])], ..good.clone() }, "layers/0/distance_mm/1"),
-            (Scan { rotations: vec![rot(1.0, vec![], vec![])], ..good.clone() }, "layers/0/angle_deg"),
-            (Scan { rotations: vec![rot(1.0, vec![1.0], vec![f64::INFINITY])], ..good.clone() }, "layers/0/distance_mm/0"),
+            (
+                Scan {
+                    rotations: vec![],
+                    ..good.clone()
+                },
+                "layers",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(1.0, vec![1.0], vec![1.0, 2.0])],
+                    ..good.clone()
+                },
+                "layers/0/distance_mm",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(f64::NAN, vec![1.0], vec![1.0])],
+                    ..good.clone()
+                },
+                "layers/0/z_mm",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(1.0, vec![1.0, 400.0], vec![1.0, 1.0])],
+                    ..good.clone()
+                },
+                "layers/0/angle_deg/1",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(1.0, vec![1.0, 4.0], vec![1.0, -1.0])],
+                    ..good.clone()
+                },
+                "layers/0/distance_mm/1",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(1.0, vec![], vec![])],
+                    ..good.clone()
+                },
+                "layers/0/angle_deg",
+            ),
+            (
+                Scan {
+                    rotations: vec![rot(1.0, vec![1.0], vec![f64::INFINITY])],
+                    ..good.clone()
+                },
+                "layers/0/distance_mm/0",
+            ),
         ];
         for (scan, path) in cases {
             let e = scan.validate(&ScanLimits::default()).unwrap_err();
@@ -276,7 +348,11 @@ mod tests {
 
     #[test]
     fn grouping_is_by_height() {
-        let r = vec![rot(4.0, vec![1.0], vec![1.0]), rot(2.0, vec![1.0], vec![1.0]), rot(4.0, vec![1.0], vec![1.0])];
+        let r = vec![
+            rot(4.0, vec![1.0], vec![1.0]),
+            rot(2.0, vec![1.0], vec![1.0]),
+            rot(4.0, vec![1.0], vec![1.0]),
+        ];
         let g = group_by_height(&r);
         assert_eq!(g, vec![(2.0, vec![1]), (4.0, vec![0, 2])]);
     }

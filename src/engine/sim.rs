@@ -126,7 +126,11 @@ impl Scene {
             tilt_y_deg: 0.0,
             wall_y_mm: 0.0,
             wall_x_range_mm: (-400.0, 1000.0),
-            port: Some(PortSpec { x_mm: 305.0, z_mm: 170.0, radius_mm: 20.0 }),
+            port: Some(PortSpec {
+                x_mm: 305.0,
+                z_mm: 170.0,
+                radius_mm: 20.0,
+            }),
             behind_mm: Some(60.0),
             side_walls_x_mm: vec![],
             side_wall_depth_mm: 0.0,
@@ -152,7 +156,9 @@ impl Scene {
 
     pub fn layer_heights(&self) -> Vec<f64> {
         let n = ((self.z_end_mm - self.z_start_mm) / self.z_step_mm + 1e-6).floor() as usize + 1;
-        (0..n).map(|i| self.z_start_mm + i as f64 * self.z_step_mm).collect()
+        (0..n)
+            .map(|i| self.z_start_mm + i as f64 * self.z_step_mm)
+            .collect()
     }
 
     /// Casts one ray; the nearest hit's range and whether it is "far" (seen
@@ -255,7 +261,11 @@ impl Scene {
         let near = hits[..n_hit].iter().copied().fold(f64::INFINITY, f64::min);
         let near_n = hits[..n_hit].iter().filter(|&&r| r < near + 8.0).count();
         let f_near = near_n as f64 / PATTERN.len() as f64;
-        let mean_near = hits[..n_hit].iter().filter(|&&r| r < near + 8.0).sum::<f64>() / near_n as f64;
+        let mean_near = hits[..n_hit]
+            .iter()
+            .filter(|&&r| r < near + 8.0)
+            .sum::<f64>()
+            / near_n as f64;
         let far_n = n_hit - near_n;
         let range = if f_near >= 0.75 {
             mean_near
@@ -263,7 +273,11 @@ impl Scene {
             if far_n * 2 < PATTERN.len() {
                 return 0.0; // mostly nothing: no return
             }
-            hits[..n_hit].iter().filter(|&&r| r >= near + 8.0).sum::<f64>() / far_n as f64
+            hits[..n_hit]
+                .iter()
+                .filter(|&&r| r >= near + 8.0)
+                .sum::<f64>()
+                / far_n as f64
         } else {
             // A mixed pixel: often no return, else a range between the two.
             if rng.gen_bool(m.mixed_dropout_p) {
@@ -309,17 +323,26 @@ impl Scene {
                         d = (rng.gen_range(m.min_range_mm..2000.0) / m.distance_quantum_mm).round()
                             * m.distance_quantum_mm;
                     }
-                    let a = ((a_true + jitter.sample(&mut rng)).rem_euclid(360.0) / m.angle_quantum_deg)
+                    let a = ((a_true + jitter.sample(&mut rng)).rem_euclid(360.0)
+                        / m.angle_quantum_deg)
                         .round()
                         * m.angle_quantum_deg;
                     angle.push(if a >= 360.0 { a - 360.0 } else { a });
                     dist.push(d);
                     quality.push(if d > 0.0 { rng.gen_range(30..=47) } else { 0 });
                 }
-                rotations.push(Rotation { z_mm: z, angle_deg: angle, distance_mm: dist, quality: Some(quality) });
+                rotations.push(Rotation {
+                    z_mm: z,
+                    angle_deg: angle,
+                    distance_mm: dist,
+                    quality: Some(quality),
+                });
             }
         }
-        Scan { sensor: self.sensor.clone(), rotations }
+        Scan {
+            sensor: self.sensor.clone(),
+            rotations,
+        }
     }
 }
 
@@ -346,8 +369,16 @@ mod tests {
         }
         // the wall straight ahead is about 305 mm away at scan angle ~182.5
         let r = &a.rotations[0];
-        let i = r.angle_deg.iter().position(|&x| (x - 182.5).abs() < 0.6).unwrap();
-        assert!((r.distance_mm[i] - 305.0).abs() < 8.0, "{}", r.distance_mm[i]);
+        let i = r
+            .angle_deg
+            .iter()
+            .position(|&x| (x - 182.5).abs() < 0.6)
+            .unwrap();
+        assert!(
+            (r.distance_mm[i] - 305.0).abs() < 8.0,
+            "{}",
+            r.distance_mm[i]
+        );
         // at the port's height the port shows: far returns or none near 180
         let mid = a.rotations.iter().find(|r| r.z_mm == 170.0).unwrap();
         let far = mid

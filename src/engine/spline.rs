@@ -89,7 +89,13 @@ impl CubicSpline {
             c.push(m[i] / 2.0);
             d.push((m[i + 1] - m[i]) / (6.0 * h[i]));
         }
-        Ok(CubicSpline { x: x.to_vec(), y: y.to_vec(), b, c, d })
+        Ok(CubicSpline {
+            x: x.to_vec(),
+            y: y.to_vec(),
+            b,
+            c,
+            d,
+        })
     }
 
     #[inline]
@@ -157,7 +163,12 @@ mod tests {
         let s = CubicSpline::not_a_knot(&x, &y).unwrap();
         for k in 0..=140 {
             let v = -0.5 + k as f64 * 0.05;
-            assert!((s.eval(v) - f(v)).abs() < 1e-9, "at {v}: {} vs {}", s.eval(v), f(v));
+            assert!(
+                (s.eval(v) - f(v)).abs() < 1e-9,
+                "at {v}: {} vs {}",
+                s.eval(v),
+                f(v)
+            );
         }
         // four points: the one cubic through them
         let s4 = CubicSpline::not_a_knot(&x[..4], &y[..4]).unwrap();
@@ -178,7 +189,12 @@ mod tests {
         assert!(cases.len() >= 4);
         for case in cases {
             let get = |k: &str| -> Vec<f64> {
-                case[k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+                case[k]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect()
             };
             let (x, y, xq, yq) = (get("x"), get("y"), get("xq"), get("yq"));
             let s = CubicSpline::not_a_knot(&x, &y).unwrap();
@@ -198,7 +214,10 @@ mod tests {
 
     #[test]
     fn rejects_bad_knots() {
-        assert_eq!(CubicSpline::not_a_knot(&[1.0], &[1.0]).unwrap_err(), SplineError::TooFewPoints);
+        assert_eq!(
+            CubicSpline::not_a_knot(&[1.0], &[1.0]).unwrap_err(),
+            SplineError::TooFewPoints
+        );
         assert_eq!(
             CubicSpline::not_a_knot(&[1.0, 1.0, 2.0], &[1.0, 2.0, 3.0]).unwrap_err(),
             SplineError::NotIncreasing

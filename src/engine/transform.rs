@@ -16,7 +16,9 @@ pub fn translation(x: f64, y: f64, z: f64) -> Matrix4<f64> {
 /// Rot(Z, angle), counter-clockwise, as a homogeneous matrix.
 pub fn rot_z(angle_deg: f64) -> Matrix4<f64> {
     let (s, c) = angle_deg.to_radians().sin_cos();
-    Matrix4::new(c, -s, 0.0, 0.0, s, c, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    Matrix4::new(
+        c, -s, 0.0, 0.0, s, c, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    )
 }
 
 /// The sensor-frame (counter-clockwise) angle of a scan angle, in degrees.
@@ -31,8 +33,14 @@ pub fn sensor_to_world(x_mm: f64, y_mm: f64, h_mm: f64, yaw_deg: f64) -> Matrix4
 }
 
 /// A polar sample in the sensor frame, as the homogeneous point [Ka Kd 0 1].
-pub fn polar_point(direction: AngleDirection, scan_angle_deg: f64, distance_mm: f64) -> Vector4<f64> {
-    let (s, c) = sensor_angle_deg(direction, scan_angle_deg).to_radians().sin_cos();
+pub fn polar_point(
+    direction: AngleDirection,
+    scan_angle_deg: f64,
+    distance_mm: f64,
+) -> Vector4<f64> {
+    let (s, c) = sensor_angle_deg(direction, scan_angle_deg)
+        .to_radians()
+        .sin_cos();
     Vector4::new(distance_mm * c, distance_mm * s, 0.0, 1.0)
 }
 
@@ -44,7 +52,12 @@ pub fn world_bearing_deg(direction: AngleDirection, yaw_deg: f64, scan_angle_deg
 
 /// The corrected yaw from the reference plane (paper eq. 9, generalised):
 /// the foot of the perpendicular, expected at `ideal_deg`, is seen at `beta_deg`.
-pub fn corrected_yaw(direction: AngleDirection, yaw_deg: f64, beta_deg: f64, ideal_deg: f64) -> f64 {
+pub fn corrected_yaw(
+    direction: AngleDirection,
+    yaw_deg: f64,
+    beta_deg: f64,
+    ideal_deg: f64,
+) -> f64 {
     match direction {
         AngleDirection::Cw => yaw_deg + (beta_deg - ideal_deg),
         AngleDirection::Ccw => yaw_deg - (beta_deg - ideal_deg),
@@ -80,7 +93,10 @@ mod tests {
         let m = sensor_to_world(302.0, 305.0, 170.0, 90.0);
         // The paper rig: cw scanner, yaw 90; the scan angle 180 looks along -y.
         let q = m * polar_point(AngleDirection::Cw, 180.0, 305.0);
-        assert!(close(q.x, 302.0) && close(q.y, 0.0) && close(q.z, 170.0), "{q:?}");
+        assert!(
+            close(q.x, 302.0) && close(q.y, 0.0) && close(q.z, 170.0),
+            "{q:?}"
+        );
         // scan angle 90 (cw) from yaw 90 looks along +x
         let q = m * polar_point(AngleDirection::Cw, 90.0, 10.0);
         assert!(close(q.x, 312.0) && close(q.y, 305.0));
@@ -92,11 +108,20 @@ mod tests {
     #[test]
     fn yaw_correction_sign() {
         // Paper: ideal 180, seen at 182.5: the frame is turned 2.5 degrees.
-        assert!(close(corrected_yaw(AngleDirection::Cw, 90.0, 182.5, 180.0), 92.5));
-        assert!(close(corrected_yaw(AngleDirection::Ccw, 90.0, 182.5, 180.0), 87.5));
+        assert!(close(
+            corrected_yaw(AngleDirection::Cw, 90.0, 182.5, 180.0),
+            92.5
+        ));
+        assert!(close(
+            corrected_yaw(AngleDirection::Ccw, 90.0, 182.5, 180.0),
+            87.5
+        ));
         // The corrected yaw puts the foot where the world says it is.
         let yaw = corrected_yaw(AngleDirection::Cw, 90.0, 182.5, 180.0);
-        assert!(close(world_bearing_deg(AngleDirection::Cw, yaw, 182.5), 90.0 - 180.0));
+        assert!(close(
+            world_bearing_deg(AngleDirection::Cw, yaw, 182.5),
+            90.0 - 180.0
+        ));
         assert!(close(wrap180(270.0), -90.0) && close(wrap180(-190.0), 170.0));
     }
 }

@@ -1,0 +1,371 @@
+//! Wire types (DTOs) of the HTTP API, with their OpenAPI schemas.
+//!
+//! Field names are fixed API: clients are generated from them. Every DTO
+//! rejects unknown fields by name, so a misspelt `tolerance_mm` is an error,
+//! not a silently ignored option.
+
+use crate::engine;
+use serde::{Deserialize, Deserializer, Serialize};
+use utoipa::ToSchema;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum AngleDirectionDto {
+    /// Clockwise (RPLIDAR): bearing = yaw_deg - angle.
+    #[default]
+    Cw,
+    /// Counter-clockwise (ROS): bearing = yaw_deg + angle.
+    Ccw,
+}
+
+/// The scanner's pose in the world frame (x, y horizontal, z up, mm).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SensorDto {
+    /// Optical centre, world x (mm).
+    pub x_mm: f64,
+    /// Optical centre, world y (mm).
+    pub y_mm: f64,
+    /// World bearing of the scanner's 0° mark, counter-clockwise from +x.
+    pub yaw_deg: f64,
+    #[serde(default)]
+    pub angle_direction: AngleDirectionDto,
+    /// 1-sigma of the scan plane's unknown tilt (default 0.02°): enters the uncertainty.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tilt_sigma_deg: Option<f64>,
+    /// 1-sigma of the slide position (default 0.05 mm): enters the uncertainty.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_sigma_mm: Option<f64>,
+}
+
+/// Distances where `null` means no return, decoded straight into `Vec<f64>`
+/// (null becomes 0, the RPLIDAR convention).
+fn nullable_distances<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    struct V;
+    impl<'de> serde::de::Visitor<'de> for V {
+        type Value = Vec<f64>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of distances in mm (0 or null: no return)")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(512));
+            while let Some(v) = seq.next_element::<Option<f64>>()? {
+                out.push(v.unwrap_or(0.0));
+            }
+            Ok(out)
+        }
+    }
+    d.deserialize_seq(V)
+}
+
+/// One rotation of the scanner at one height. Several may share `z_mm`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LayerDto {
+    /// Height of the scan plane (mm).
+    pub z_mm: f64,
+    /// Scan angles in [0, 360] degrees, in any order.
+    pub angle_deg: Vec<f64>,
+    /// Distances (mm); 0 or null means no return.
+    #[serde(deserialize_with = "nullable_distances")]
+    #[schema(value_type = Vec<Option<f64>>)]
+    pub distance_mm: Vec<f64>,
+    /// Optional quality per sample; 0 marks an invalid sample.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<Vec<u16>>,
+}
+
+/// A layered scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ScanDto {
+    pub sensor: SensorDto,
+    pub layers: Vec<LayerDto>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum MethodDto {
+    /// Fuse every layer and rotation, sub-step edges, circle fit.
+    #[default]
+    Fit,
+    /// The seed paper's method, reproduced faithfully.
+    Paper,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PortDto {
+    /// Scan-angle window [lo, hi] holding the port. Without it, fit searches all around.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_deg: Option<[f64; 2]>,
+    /// Nominal radius: a prior for the fit and a check on what is found.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius_mm: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceDto {
+    /// Scan angles [lo, hi] where the foot of the perpendicular to the reference plane is searched.
+    pub window_deg: [f64; 2],
+    /// Where that foot is seen with the nominal yaw.
+    #[serde(default = "default_ideal")]
+    pub ideal_deg: f64,
+}
+
+fn default_ideal() -> f64 {
+    180.0
+}
+
+/// Options shared by a locate and by every position of a job.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LocateOptions {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<MethodDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub port: Option<PortDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<ReferenceDto>,
+    /// What `confidence` refers to (default 5 mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance_mm: Option<f64>,
+}
+
+/// `POST /v1/locate`: exactly one of `scan` and `capture_id`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LocateRequest {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scan: Option<ScanDto>,
+    /// A stored capture to locate instead of an inline scan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capture_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<MethodDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub port: Option<PortDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<ReferenceDto>,
+    /// What `confidence` refers to (default 5 mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance_mm: Option<f64>,
+}
+
+impl LocateRequest {
+    pub fn options(&self) -> LocateOptions {
+        LocateOptions {
+            method: self.method,
+            port: self.port.clone(),
+            reference: self.reference.clone(),
+            tolerance_mm: self.tolerance_mm,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Point3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+impl From<[f64; 3]> for Point3 {
+    fn from(v: [f64; 3]) -> Self {
+        Point3 {
+            x: v[0],
+            y: v[1],
+            z: v[2],
+        }
+    }
+}
+
+impl From<Point3> for [f64; 3] {
+    fn from(p: Point3) -> Self {
+        [p.x, p.y, p.z]
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct EdgePointDto {
+    pub x_mm: f64,
+    pub y_mm: f64,
+    pub z_mm: f64,
+    /// The scan angle at which the edge lies.
+    pub angle_deg: f64,
+    /// The wall's range at that angle.
+    pub distance_mm: f64,
+    /// 1-sigma of the edge's placement along the wall.
+    pub sigma_mm: f64,
+    /// False when the circle fit rejected it as an outlier.
+    pub used: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TargetSectionDto {
+    pub layer_index: usize,
+    pub hole_layer_index: usize,
+    pub z_mm: f64,
+    pub angle_deg: f64,
+    pub distance_mm: f64,
+    pub points_in_hole: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PaperDiagnosticsDto {
+    pub bottom: TargetSectionDto,
+    pub top: TargetSectionDto,
+    pub reference_layer_z_mm: f64,
+    pub beta_deg: f64,
+    pub theta_deg: f64,
+    pub window_deg: [f64; 2],
+    pub layers: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FitDiagnosticsDto {
+    pub layers: usize,
+    pub rotations: usize,
+    pub samples: usize,
+    /// Hole-like candidates examined.
+    pub candidates: usize,
+    pub wall_distance_mm: f64,
+    pub wall_sigma_mm: f64,
+    pub wall_inliers: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference_beta_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference_sigma_deg: Option<f64>,
+    pub circle_rms_mm: f64,
+    pub chi2_per_dof: f64,
+    pub edge_points: usize,
+    pub outliers: usize,
+    pub rows_with_edges: usize,
+    pub iterations: usize,
+    pub port_angle_deg: [f64; 2],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unconstrained_radius_mm: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct DiagnosticsDto {
+    /// Time in the engine (µs).
+    pub engine_us: u64,
+    /// Time decoding the request (µs), when measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decode_us: Option<u64>,
+    pub layers: usize,
+    pub rotations: usize,
+    pub samples: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub capture_id: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fit: Option<FitDiagnosticsDto>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperDiagnosticsDto>,
+}
+
+/// `200` of `POST /v1/locate`: the port.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LocateResponse {
+    /// The port's centre in world coordinates (mm).
+    pub center_mm: Point3,
+    pub radius_mm: f64,
+    pub radius_sigma_mm: f64,
+    /// Unit normal of the port plane, towards the sensor.
+    pub normal: Point3,
+    /// 1-sigma of the centre along its worst axis in the port plane (mm).
+    pub uncertainty_mm: f64,
+    /// Estimated P(|true centre - center_mm| <= tolerance_mm).
+    pub confidence: f64,
+    pub tolerance_mm: f64,
+    /// Covariance of the centre in world coordinates (mm², row-major 3×3).
+    pub covariance_mm2: [[f64; 3]; 3],
+    pub edge_points: Vec<EdgePointDto>,
+    /// The yaw actually used.
+    pub sensor_yaw_deg: f64,
+    pub yaw_correction_deg: f64,
+    pub method: MethodDto,
+    /// The stored result's id, when results are recorded.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub result_id: Option<String>,
+    pub diagnostics: DiagnosticsDto,
+}
+
+impl From<AngleDirectionDto> for engine::AngleDirection {
+    fn from(d: AngleDirectionDto) -> Self {
+        match d {
+            AngleDirectionDto::Cw => engine::AngleDirection::Cw,
+            AngleDirectionDto::Ccw => engine::AngleDirection::Ccw,
+        }
+    }
+}
+
+impl From<engine::AngleDirection> for AngleDirectionDto {
+    fn from(d: engine::AngleDirection) -> Self {
+        match d {
+            engine::AngleDirection::Cw => AngleDirectionDto::Cw,
+            engine::AngleDirection::Ccw => AngleDirectionDto::Ccw,
+        }
+    }
+}
+
+impl From<ScanDto> for engine::Scan {
+    /// Moves the sample vectors; nothing is copied.
+    fn from(s: ScanDto) -> Self {
+        let mut sensor = engine::SensorPose::new(
+            s.sensor.x_mm,
+            s.sensor.y_mm,
+            s.sensor.yaw_deg,
+            s.sensor.angle_direction.into(),
+        );
+        if let Some(t) = s.sensor.tilt_sigma_deg {
+            sensor.tilt_sigma_deg = t;
+        }
+        if let Some(p) = s.sensor.position_sigma_mm {
+            sensor.position_sigma_mm = p;
+        }
+        engine::Scan {
+            sensor,
+            rotations: s
+                .layers
+                .into_iter()
+                .map(|l| engine::Rotation {
+                    z_mm: l.z_mm,
+                    angle_deg: l.angle_deg,
+                    distance_mm: l.distance_mm,
+                    quality: l.quality,
+                })
+                .collect(),
+        }
+    }
+}
+
+impl From<&engine::Scan> for ScanDto {
+    fn from(s: &engine::Scan) -> Self {
+        let d = engine::SensorPose::new(0.0, 0.0, 0.0, engine::AngleDirection::Cw);
+        ScanDto {
+            sensor: SensorDto {
+                x_mm: s.sensor.x_mm,
+                y_mm: s.sensor.y_mm,
+                yaw_deg: s.sensor.yaw_deg,
+                angle_direction: s.sensor.direction.into(),
+                tilt_sigma_deg: (s.sensor.tilt_sigma_deg != d.tilt_sigma_deg)
+                    .then_some(s.sensor.tilt_sigma_deg),
+                position_sigma_mm: (s.sensor.position_sigma_mm != d.position_sigma_mm)
+                    .then_some(s.sensor.position_sigma_mm),
+            },
+            layers: s
+                .rotations
+                .iter()
+                .map(|r| LayerDto {
+                    z_mm: r.z_mm,
+                    angle_deg: r.angle_deg.clone(),
+                    distance_mm: r.distance_mm.clone(),
+                    quality: r.quality.clone(),
+                })
+                .collect(),
+        }
+    }
+}

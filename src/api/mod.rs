@@ -1,0 +1,236 @@
+//! The API boundary: wire types and the locate use case, shared by the HTTP
+//! adapter, the CLI and the job workers. No axum here.
+
+pub mod dto;
+
+use crate::engine::{self, LocateConfig, LocateError, Method, NotFound, Reference, ScanLimits};
+use crate::problem::{pointer, Kind, Problem};
+use dto::*;
+use std::time::Instant;
+
+/// Decodes JSON into `T`, turning serde's error into a problem that names
+/// the offending field with a JSON pointer.
+pub fn decode_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    let value = serde_path_to_error::deserialize(de).map_err(|e| {
+        let mut segs: Vec<String> = e
+            .path()
+            .iter()
+            .filter_map(|s| match s {
+                serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
+                serde_path_to_error::Segment::Map { key } => Some(key.clone()),
+                serde_path_to_error::Segment::Enum { variant } => Some(variant.clone()),
+                serde_path_to_error::Segment::Unknown => None,
+            })
+            .collect();
+        let msg = e.inner().to_string();
+        // "unknown field `tolerence_mm`, expected ...": point at the field itself
+        if let Some(rest) = msg.strip_prefix("unknown field `") {
+            if let Some(name) = rest.split('`').next() {
+                if segs.last().map(String::as_str) != Some(name) {
+                    segs.push(name.to_string());
+                }
+            }
+        }
+        let segs_ref: Vec<&str> = segs.iter().map(|s| s.as_str()).collect();
+        let ptr = pointer(&segs_ref);
+        let ptr = if ptr.is_empty() { "".to_string() } else { ptr };
+        let mut p = Problem::at(Kind::InvalidJson, ptr, msg);
+        if e.inner().is_eof() || e.inner().is_syntax() {
+            p.detail = format!("malformed JSON: {}", e.inner());
+        }
+        p
+    })?;
+    // trailing garbage
+    Ok(value)
+}
+
+/// The engine configuration for a set of options.
+pub fn engine_config(opts: &LocateOptions, limits: ScanLimits) -> LocateConfig {
+    LocateConfig {
+        method: match opts.method.unwrap_or_default() {
+            MethodDto::Fit => Method::Fit,
+            MethodDto::Paper => Method::Paper,
+        },
+        window_deg: opts
+            .port
+            .as_ref()
+            .and_then(|p| p.window_deg)
+            .map(|w| (w[0], w[1])),
+        radius_mm: opts.port.as_ref().and_then(|p| p.radius_mm),
+        reference: opts.reference.as_ref().map(|r| Reference {
+            window_deg: (r.window_deg[0], r.window_deg[1]),
+            ideal_deg: r.ideal_deg,
+        }),
+        tolerance_mm: opts.tolerance_mm.unwrap_or(5.0),
+        limits,
+        ..LocateConfig::default()
+    }
+}
+
+pub fn not_found_reason(n: &NotFound) -> &'static str {
+    match n {
+        NotFound::NoCandidate => "no-candidate",
+        NotFound::OutsideScannedHeights => "outside-scanned-heights",
+        NotFound::OutsideWindow => "outside-window",
+        NotFound::NotAPort(_) => "not-a-port",
+        NotFound::Ambiguous(_) => "ambiguous",
+        NotFound::TooFewLayers => "too-few-layers",
+        NotFound::NoEdges => "no-edges",
+    }
+}
+
+/// The problem for an engine error.
+pub fn problem_of(e: &LocateError) -> Problem {
+    match e {
+        LocateError::InvalidScan(s) => {
+            let mut segs = vec!["scan"];
+            segs.extend(s.path.iter().map(|x| x.as_str()));
+            Problem::at(Kind::ValidationFailed, pointer(&segs), s.message.clone())
+        }
+        LocateError::InvalidConfig { path, message } => {
+            Problem::at(Kind::ValidationFailed, path.clone(), message.clone())
+        }
+        LocateError::PortNotFound(n) => {
+            let mut p = Problem::new(Kind::PortNotFound, n.to_string());
+            p.reason = Some(not_found_reason(n).to_string());
+            p
+        }
+        LocateError::ReferenceNotFound(m) => {
+            Problem::at(Kind::ReferenceNotFound, "/reference/window_deg", m.clone())
+        }
+    }
+}
+
+/// Runs the engine on a scan and builds the response.
+pub fn locate(
+    scan: &engine::Scan,
+    opts: &LocateOptions,
+    limits: ScanLimits,
+) -> Result<LocateResponse, Problem> {
+    let cfg = engine_config(opts, limits);
+    let t = Instant::now();
+    let loc = engine::locate(scan, &cfg).map_err(|e| problem_of(&e))?;
+    let engine_us = t.elapsed().as_micros() as u64;
+    Ok(response(scan, loc, engine_us))
+}
+
+pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> LocateResponse {
+    let cov = l.covariance;
+    LocateResponse {
+        center_mm: l.center_mm.into(),
+        radius_mm: l.radius_mm,
+        radius_sigma_mm: l.radius_sigma_mm,
+        normal: l.normal.into(),
+        uncertainty_mm: l.uncertainty_mm,
+        confidence: l.confidence,
+        tolerance_mm: l.tolerance_mm,
+        covariance_mm2: [
+            [cov[(0, 0)], cov[(0, 1)], cov[(0, 2)]],
+            [cov[(1, 0)], cov[(1, 1)], cov[(1, 2)]],
+            [cov[(2, 0)], cov[(2, 1)], cov[(2, 2)]],
+        ],
+        edge_points: l
+            .edge_points
+            .iter()
+            .map(|e| EdgePointDto {
+                x_mm: e.x_mm,
+                y_mm: e.y_mm,
+                z_mm: e.z_mm,
+                angle_deg: e.angle_deg,
+                distance_mm: e.distance_mm,
+                sigma_mm: e.sigma_mm,
+                used: e.used,
+            })
+            .collect(),
+        sensor_yaw_deg: l.sensor_yaw_deg,
+        yaw_correction_deg: l.yaw_correction_deg,
+        method: match l.method {
+            Method::Fit => MethodDto::Fit,
+            Method::Paper => MethodDto::Paper,
+        },
+        result_id: None,
+        diagnostics: DiagnosticsDto {
+            engine_us,
+            decode_us: None,
+            layers: engine::scan::group_by_height(&scan.rotations).len(),
+            rotations: scan.rotations.len(),
+            samples: scan.sample_count(),
+            capture_id: None,
+            fit: l.fit.map(|f| FitDiagnosticsDto {
+                layers: f.layers,
+                rotations: f.rotations,
+                samples: f.samples,
+                candidates: f.candidates,
+                wall_distance_mm: f.wall_distance_mm,
+                wall_sigma_mm: f.wall_sigma_mm,
+                wall_inliers: f.wall_inliers,
+                reference_beta_deg: f.reference_beta_deg,
+                reference_sigma_deg: f.reference_sigma_deg,
+                circle_rms_mm: f.circle_rms_mm,
+                chi2_per_dof: f.chi2_per_dof,
+                edge_points: f.edge_points,
+                outliers: f.outliers,
+                rows_with_edges: f.rows_with_edges,
+                iterations: f.iterations,
+                port_angle_deg: [f.port_angle_deg.0, f.port_angle_deg.1],
+                unconstrained_radius_mm: f.unconstrained_radius_mm,
+            }),
+            paper: l.paper.map(|p| {
+                let sec = |s: engine::TargetSection| TargetSectionDto {
+                    layer_index: s.layer_index,
+                    hole_layer_index: s.hole_layer_index,
+                    z_mm: s.z_mm,
+                    angle_deg: s.angle_deg,
+                    distance_mm: s.distance_mm,
+                    points_in_hole: s.points_in_hole,
+                };
+                PaperDiagnosticsDto {
+                    bottom: sec(p.bottom),
+                    top: sec(p.top),
+                    reference_layer_z_mm: p.reference_layer_z_mm,
+                    beta_deg: p.beta_deg,
+                    theta_deg: p.theta_deg,
+                    window_deg: [p.window_deg.0, p.window_deg.1],
+                    layers: p.layers,
+                }
+            }),
+        },
+    }
+}
+
+/// Decodes a locate request body and, for an inline scan, runs it: the
+/// whole CPU-bound path, to run on a blocking thread.
+pub fn locate_inline(
+    body: &[u8],
+    limits: ScanLimits,
+) -> Result<(LocateRequest, Option<LocateResponse>), Problem> {
+    let t = Instant::now();
+    let mut req: LocateRequest = decode_json(body)?;
+    let decode_us = t.elapsed().as_micros() as u64;
+    check_source(&req)?;
+    let Some(scan_dto) = req.scan.take() else {
+        return Ok((req, None));
+    };
+    let scan: engine::Scan = scan_dto.into();
+    let mut resp = locate(&scan, &req.options(), limits)?;
+    resp.diagnostics.decode_us = Some(decode_us);
+    Ok((req, Some(resp)))
+}
+
+/// Exactly one of `scan` and `capture_id`.
+pub fn check_source(req: &LocateRequest) -> Result<(), Problem> {
+    match (&req.scan, &req.capture_id) {
+        (Some(_), Some(_)) => Err(Problem::at(
+            Kind::ValidationFailed,
+            "/capture_id",
+            "give either scan or capture_id, not both",
+        )),
+        (None, None) => Err(Problem::at(
+            Kind::ValidationFailed,
+            "/scan",
+            "give a scan or a capture_id",
+        )),
+        _ => Ok(()),
+    }
+}

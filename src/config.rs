@@ -1,0 +1,64 @@
+//! Service configuration: one struct, filled from flags, env and (later) a
+//! config file, validated before the service starts.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub addr: SocketAddr,
+    /// Where the embedded SQLite database lives.
+    pub data_dir: PathBuf,
+    /// PostgreSQL instead of the embedded SQLite, for several replicas.
+    pub database_url: Option<String>,
+    pub limits: Limits,
+    /// CORS: allowed origins; empty means CORS is off.
+    pub cors_origins: Vec<String>,
+    pub json_logs: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct Limits {
+    pub max_body_bytes: usize,
+    pub max_layers: usize,
+    pub max_samples_per_rotation: usize,
+    /// Locates running at once; past it, 503 with Retry-After.
+    pub max_concurrent_locates: usize,
+    pub request_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_body_bytes: 16 * 1024 * 1024,
+            max_layers: 4096,
+            max_samples_per_rotation: 16384,
+            max_concurrent_locates: 8,
+            request_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+impl Limits {
+    pub fn scan_limits(&self) -> crate::engine::ScanLimits {
+        crate::engine::ScanLimits {
+            max_layers: self.max_layers,
+            max_samples_per_rotation: self.max_samples_per_rotation,
+            ..Default::default()
+        }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            data_dir: PathBuf::from("./data"),
+            database_url: None,
+            limits: Limits::default(),
+            cors_origins: Vec::new(),
+            json_logs: false,
+        }
+    }
+}

@@ -1,0 +1,259 @@
+//! The HTTP adapter (axum): routing, body limits, problem responses,
+//! request ids, compression, timeouts. Thin: the work is in `api` and `engine`.
+
+mod locate;
+pub mod openapi;
+mod problem_response;
+
+use crate::config::Config;
+use crate::problem::{Kind, Problem};
+use axum::extract::{Path, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use std::future::Future;
+use std::sync::Arc;
+use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
+use tower_http::compression::CompressionLayer;
+use tower_http::decompression::RequestDecompressionLayer;
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
+use tower_http::trace::TraceLayer;
+use utoipa::OpenApi;
+
+pub use problem_response::ProblemResponse;
+
+/// What every handler can reach.
+#[derive(Clone)]
+pub struct AppState {
+    pub config: Arc<Config>,
+    pub locate_permits: Arc<Semaphore>,
+}
+
+#[derive(Clone, Default)]
+struct MakeId;
+
+impl MakeRequestId for MakeId {
+    fn make_request_id<B>(&mut self, _req: &axum::http::Request<B>) -> Option<RequestId> {
+        let id: u128 = rand::random();
+        HeaderValue::from_str(&format!("{id:032x}"))
+            .ok()
+            .map(RequestId::new)
+    }
+}
+
+/// The service, bound and ready to run (zero-to-production's `Application`).
+pub struct Application {
+    listener: TcpListener,
+    router: Router,
+}
+
+impl Application {
+    /// Binds `config.addr` (port 0 picks a free port) and builds the router.
+    pub async fn build(config: Config) -> std::io::Result<Application> {
+        let listener = TcpListener::bind(config.addr).await?;
+        Ok(Application::with_listener(config, listener))
+    }
+
+    /// Builds around a listener the caller bound (tests, socket activation).
+    pub fn with_listener(config: Config, listener: TcpListener) -> Application {
+        let state = AppState {
+            locate_permits: Arc::new(Semaphore::new(config.limits.max_concurrent_locates.max(1))),
+            config: Arc::new(config),
+        };
+        Application {
+            listener,
+            router: router(state),
+        }
+    }
+
+    pub fn local_addr(&self) -> std::net::SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    /// Serves until `shutdown` resolves, then drains requests in flight.
+    pub async fn run_until(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        axum::serve(self.listener, self.router)
+            .with_graceful_shutdown(shutdown)
+            .await
+    }
+}
+
+async fn timeout_mw(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let limit = state.config.limits.request_timeout;
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => ProblemResponse(Problem::new(
+            Kind::Timeout,
+            format!("no answer within {} ms", limit.as_millis()),
+        ))
+        .into_response(),
+    }
+}
+
+/// Stamps the request id into problem bodies as `instance`.
+async fn problem_instance_mw(req: Request, next: Next) -> Response {
+    let id = req
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let resp = next.run(req).await;
+    let is_problem = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    match (id, is_problem) {
+        (Some(id), true) => {
+            let (mut parts, body) = resp.into_parts();
+            let Ok(bytes) = axum::body::to_bytes(body, 1 << 20).await else {
+                return StatusCode::INTERNAL_SERVER_ERROR.into_response();
+            };
+            let Ok(mut p) = serde_json::from_slice::<Problem>(&bytes) else {
+                return Response::from_parts(parts, axum::body::Body::from(bytes));
+            };
+            p.instance.get_or_insert(id);
+            let out = serde_json::to_vec(&p).unwrap_or_default();
+            parts.headers.remove(header::CONTENT_LENGTH);
+            Response::from_parts(parts, axum::body::Body::from(out))
+        }
+        _ => resp,
+    }
+}
+
+pub fn router(state: AppState) -> Router {
+    let api = Router::new()
+        .route("/v1/locate", post(locate::locate))
+        .route("/v1/info", get(info))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/problems/{slug}", get(problem_doc))
+        .route("/openapi.json", get(openapi_json))
+        .method_not_allowed_fallback(|| async {
+            ProblemResponse(Problem::new(
+                Kind::MethodNotAllowed,
+                "this route does not take that method",
+            ))
+        })
+        .fallback(|| async { ProblemResponse(Problem::new(Kind::NotFound, "no such route")) })
+        .layer(middleware::from_fn_with_state(state.clone(), timeout_mw))
+        .with_state(state.clone());
+    let docs: Router = utoipa_swagger_ui::SwaggerUi::new("/docs")
+        .url("/docs/openapi.json", openapi::ApiDoc::openapi())
+        .into();
+    let mut app = api.merge(docs);
+    if !state.config.cors_origins.is_empty() {
+        let origins: Vec<HeaderValue> = state
+            .config
+            .cors_origins
+            .iter()
+            .filter_map(|o| o.parse().ok())
+            .collect();
+        app = app.layer(
+            tower_http::cors::CorsLayer::new()
+                .allow_origin(origins)
+                .allow_methods([
+                    axum::http::Method::GET,
+                    axum::http::Method::POST,
+                    axum::http::Method::DELETE,
+                ])
+                .allow_headers([
+                    header::AUTHORIZATION,
+                    header::CONTENT_TYPE,
+                    header::HeaderName::from_static("idempotency-key"),
+                ]),
+        );
+    }
+    app.layer(middleware::from_fn(problem_instance_mw))
+        .layer(CompressionLayer::new().gzip(true))
+        .layer(RequestDecompressionLayer::new().gzip(true))
+        .layer(
+            TraceLayer::new_for_http().make_span_with(|req: &axum::http::Request<axum::body::Body>| {
+                let id = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("-");
+                tracing::info_span!("request", method = %req.method(), path = %req.uri().path(), request_id = %id)
+            }),
+        )
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeId))
+}
+
+#[utoipa::path(get, path = "/healthz", tag = "ops", responses((status = 200, description = "The process is alive", body = String)))]
+async fn healthz() -> &'static str {
+    "ok"
+}
+
+#[utoipa::path(get, path = "/readyz", tag = "ops", responses((status = 200, description = "Ready to serve", body = serde_json::Value)))]
+async fn readyz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ready", "locate": "ok"}))
+}
+
+#[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct InfoLimits {
+    pub max_body_bytes: usize,
+    pub max_layers: usize,
+    pub max_samples_per_rotation: usize,
+    pub max_concurrent_locates: usize,
+    pub request_timeout_ms: u64,
+}
+
+#[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct Info {
+    pub name: &'static str,
+    pub version: &'static str,
+    pub build: &'static str,
+    pub storage: String,
+    pub limits: InfoLimits,
+}
+
+#[utoipa::path(get, path = "/v1/info", tag = "ops", responses((status = 200, description = "Version, build, storage and limits", body = Info)))]
+async fn info(State(state): State<AppState>) -> Json<Info> {
+    let l = &state.config.limits;
+    Json(Info {
+        name: "portloc",
+        version: env!("CARGO_PKG_VERSION"),
+        build: if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        },
+        storage: if state.config.database_url.is_some() {
+            "postgres".into()
+        } else {
+            "sqlite".into()
+        },
+        limits: InfoLimits {
+            max_body_bytes: l.max_body_bytes,
+            max_layers: l.max_layers,
+            max_samples_per_rotation: l.max_samples_per_rotation,
+            max_concurrent_locates: l.max_concurrent_locates,
+            request_timeout_ms: l.request_timeout.as_millis() as u64,
+        },
+    })
+}
+
+#[utoipa::path(get, path = "/problems/{slug}", tag = "ops", params(("slug" = String, Path, description = "A problem type's slug")),
+    responses((status = 200, description = "What a problem type means", body = serde_json::Value),
+              (status = 404, description = "No such problem type", body = Problem, content_type = "application/problem+json")))]
+async fn problem_doc(Path(slug): Path<String>) -> Response {
+    match Kind::from_slug(&slug) {
+        Some(k) => Json(serde_json::json!({
+            "type": format!("/problems/{}", k.slug()), "title": k.title(), "status": k.status(), "description": k.describe()
+        }))
+        .into_response(),
+        None => ProblemResponse(Problem::new(Kind::NotFound, format!("no problem type {slug:?}"))).into_response(),
+    }
+}
+
+#[utoipa::path(get, path = "/openapi.json", tag = "ops", responses((status = 200, description = "This OpenAPI document", body = serde_json::Value)))]
+async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(openapi::ApiDoc::openapi())
+}

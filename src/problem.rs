@@ -1,0 +1,232 @@
+//! RFC 9457 problem details: every error a client sees.
+//!
+//! `type` is a stable URI reference `/problems/<slug>`; the service serves a
+//! short description at that path. Field errors carry a JSON pointer.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// The problem types portloc answers with. Their slugs are stable API.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    InvalidJson,
+    UnsupportedMediaType,
+    ValidationFailed,
+    PortNotFound,
+    ReferenceNotFound,
+    PayloadTooLarge,
+    NotFound,
+    MethodNotAllowed,
+    Unauthorized,
+    Forbidden,
+    TooManyRequests,
+    Overloaded,
+    Timeout,
+    Conflict,
+    IdempotencyMismatch,
+    StorageUnavailable,
+    Internal,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 17] = [
+        Kind::InvalidJson,
+        Kind::UnsupportedMediaType,
+        Kind::ValidationFailed,
+        Kind::PortNotFound,
+        Kind::ReferenceNotFound,
+        Kind::PayloadTooLarge,
+        Kind::NotFound,
+        Kind::MethodNotAllowed,
+        Kind::Unauthorized,
+        Kind::Forbidden,
+        Kind::TooManyRequests,
+        Kind::Overloaded,
+        Kind::Timeout,
+        Kind::Conflict,
+        Kind::IdempotencyMismatch,
+        Kind::StorageUnavailable,
+        Kind::Internal,
+    ];
+
+    pub fn slug(self) -> &'static str {
+        match self {
+            Kind::InvalidJson => "invalid-json",
+            Kind::UnsupportedMediaType => "unsupported-media-type",
+            Kind::ValidationFailed => "validation-failed",
+            Kind::PortNotFound => "port-not-found",
+            Kind::ReferenceNotFound => "reference-not-found",
+            Kind::PayloadTooLarge => "payload-too-large",
+            Kind::NotFound => "not-found",
+            Kind::MethodNotAllowed => "method-not-allowed",
+            Kind::Unauthorized => "unauthorized",
+            Kind::Forbidden => "forbidden",
+            Kind::TooManyRequests => "too-many-requests",
+            Kind::Overloaded => "overloaded",
+            Kind::Timeout => "timeout",
+            Kind::Conflict => "conflict",
+            Kind::IdempotencyMismatch => "idempotency-mismatch",
+            Kind::StorageUnavailable => "storage-unavailable",
+            Kind::Internal => "internal",
+        }
+    }
+
+    pub fn from_slug(s: &str) -> Option<Kind> {
+        Kind::ALL.into_iter().find(|k| k.slug() == s)
+    }
+
+    pub fn status(self) -> u16 {
+        match self {
+            Kind::InvalidJson => 400,
+            Kind::UnsupportedMediaType => 415,
+            Kind::ValidationFailed
+            | Kind::PortNotFound
+            | Kind::ReferenceNotFound
+            | Kind::IdempotencyMismatch => 422,
+            Kind::PayloadTooLarge => 413,
+            Kind::NotFound => 404,
+            Kind::MethodNotAllowed => 405,
+            Kind::Unauthorized => 401,
+            Kind::Forbidden => 403,
+            Kind::TooManyRequests => 429,
+            Kind::Overloaded | Kind::StorageUnavailable => 503,
+            Kind::Timeout => 408,
+            Kind::Conflict => 409,
+            Kind::Internal => 500,
+        }
+    }
+
+    pub fn title(self) -> &'static str {
+        match self {
+            Kind::InvalidJson => "The body is not valid JSON for this request",
+            Kind::UnsupportedMediaType => "Unsupported content type",
+            Kind::ValidationFailed => "The request is well-formed but a value is invalid",
+            Kind::PortNotFound => "No port found",
+            Kind::ReferenceNotFound => "The reference plane was not found",
+            Kind::PayloadTooLarge => "The body is larger than the configured limit",
+            Kind::NotFound => "Not found",
+            Kind::MethodNotAllowed => "Method not allowed",
+            Kind::Unauthorized => "An API key is required",
+            Kind::Forbidden => "The API key lacks the scope for this request",
+            Kind::TooManyRequests => "Too many requests",
+            Kind::Overloaded => "The service is saturated; retry later",
+            Kind::Timeout => "The request took longer than the configured timeout",
+            Kind::Conflict => "A request with this idempotency key is still being processed",
+            Kind::IdempotencyMismatch => "The idempotency key was used with a different body",
+            Kind::StorageUnavailable => "Storage is unavailable",
+            Kind::Internal => "Internal error",
+        }
+    }
+
+    pub fn describe(self) -> &'static str {
+        match self {
+            Kind::InvalidJson => "The body could not be decoded: bad syntax, a wrong type, a missing or an unknown field. `pointer` names the field.",
+            Kind::UnsupportedMediaType => "Send application/json (or text/csv where a route says so).",
+            Kind::ValidationFailed => "A value is out of range or inconsistent (NaN, lengths that differ, an angle outside [0, 360], a negative distance). `pointer` names it.",
+            Kind::PortNotFound => "The scan holds no port, or none wholly inside the scanned heights and window. The arm must not move. `reason` says why.",
+            Kind::ReferenceNotFound => "No flat reference plane was found in reference.window_deg, so the yaw cannot be corrected.",
+            Kind::PayloadTooLarge => "The body exceeds the limit (limits.max_body_bytes in GET /v1/info).",
+            Kind::NotFound => "No such resource.",
+            Kind::MethodNotAllowed => "The route exists but not with this method.",
+            Kind::Unauthorized => "Send Authorization: Bearer <key>.",
+            Kind::Forbidden => "GETs need the read scope; locate, captures and jobs need write.",
+            Kind::TooManyRequests => "A queue is full; retry after Retry-After seconds.",
+            Kind::Overloaded => "All locate slots are busy; retry after Retry-After seconds.",
+            Kind::Timeout => "The request did not finish within the request timeout.",
+            Kind::Conflict => "The first request with this Idempotency-Key has not finished yet.",
+            Kind::IdempotencyMismatch => "An Idempotency-Key is bound to the body first sent with it.",
+            Kind::StorageUnavailable => "The database cannot be reached; locate with an inline scan still works.",
+            Kind::Internal => "A bug: please report it with the request id.",
+        }
+    }
+}
+
+/// A field error inside a problem.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FieldError {
+    /// JSON pointer (RFC 6901) to the offending field of the request body.
+    pub pointer: String,
+    pub detail: String,
+}
+
+/// RFC 9457 problem details.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Problem {
+    /// A stable URI reference: `/problems/<slug>`.
+    #[serde(rename = "type")]
+    pub type_: String,
+    pub title: String,
+    pub status: u16,
+    pub detail: String,
+    /// JSON pointer to the offending field, when there is one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pointer: Option<String>,
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub errors: Vec<FieldError>,
+    /// For port-not-found: a machine-readable reason.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// The request id, when known.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instance: Option<String>,
+    /// Seconds to wait before a retry (429, 503).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub retry_after_s: Option<u64>,
+}
+
+impl Problem {
+    pub fn new(kind: Kind, detail: impl Into<String>) -> Self {
+        Problem {
+            type_: format!("/problems/{}", kind.slug()),
+            title: kind.title().to_string(),
+            status: kind.status(),
+            detail: detail.into(),
+            pointer: None,
+            errors: Vec::new(),
+            reason: None,
+            instance: None,
+            retry_after_s: None,
+        }
+    }
+
+    pub fn at(kind: Kind, pointer: impl Into<String>, detail: impl Into<String>) -> Self {
+        let pointer = pointer.into();
+        let detail = detail.into();
+        let mut p = Problem::new(kind, format!("{pointer}: {detail}"));
+        p.errors.push(FieldError {
+            pointer: pointer.clone(),
+            detail,
+        });
+        p.pointer = Some(pointer);
+        p
+    }
+
+    pub fn kind(&self) -> Option<Kind> {
+        self.type_
+            .strip_prefix("/problems/")
+            .and_then(Kind::from_slug)
+    }
+
+    pub fn retry_after(mut self, s: u64) -> Self {
+        self.retry_after_s = Some(s);
+        self
+    }
+}
+
+/// Escapes one JSON pointer segment (RFC 6901).
+pub fn escape_segment(s: &str) -> String {
+    s.replace('~', "~0").replace('/', "~1")
+}
+
+pub fn pointer(segments: &[&str]) -> String {
+    segments
+        .iter()
+        .map(|s| format!("/{}", escape_segment(s)))
+        .collect()
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({}): {}", self.title, self.status, self.detail)
+    }
+}

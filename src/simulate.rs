@@ -1,0 +1,172 @@
+//! Named scenes for `portloc simulate`, the fixtures and the calibration
+//! study: a locate request plus its ground truth.
+
+use crate::api::dto::*;
+use crate::engine::sim::{BoxFace, PaperPosition, Scene};
+use serde::{Deserialize, Serialize};
+
+/// What a scene variation changes from the paper rig.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, clap::Args)]
+pub struct SceneOptions {
+    /// Base position: front, y-50 or y+50.
+    #[arg(long, default_value = "front")]
+    pub position: String,
+    #[arg(long)]
+    pub radius_mm: Option<f64>,
+    /// Distance from the scanner to the wall (mm); the paper's is 305.
+    #[arg(long)]
+    pub wall_distance_mm: Option<f64>,
+    #[arg(long)]
+    pub yaw_error_deg: Option<f64>,
+    /// Unknown tilt of the scan plane about world x (degrees).
+    #[arg(long)]
+    pub tilt_deg: Option<f64>,
+    /// Nothing behind the port: the beam returns nothing there.
+    #[arg(long)]
+    pub no_behind: bool,
+    #[arg(long)]
+    pub rotations: Option<usize>,
+    #[arg(long)]
+    pub layer_step_mm: Option<f64>,
+    /// Lowest and highest layer (mm); the paper's are 144 and 200.
+    #[arg(long)]
+    pub z_start_mm: Option<f64>,
+    #[arg(long)]
+    pub z_end_mm: Option<f64>,
+    /// A flat wall: no port at all.
+    #[arg(long)]
+    pub no_port: bool,
+    /// Port centre height (mm); the paper's is 170.
+    #[arg(long)]
+    pub port_z_mm: Option<f64>,
+    /// Side walls, a corner and a table edge around the port.
+    #[arg(long)]
+    pub clutter: bool,
+    /// Leave the port window out of the request: search all around.
+    #[arg(long)]
+    pub no_window: bool,
+    /// Counter-clockwise scanner (ROS convention).
+    #[arg(long)]
+    pub ccw: bool,
+    /// The tilt sigma the request declares (degrees).
+    #[arg(long)]
+    pub tilt_sigma_deg: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthDto {
+    /// Whether there is a port the service must find.
+    pub port: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub center_mm: Option<Point3>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub normal: Option<Point3>,
+    pub true_yaw_deg: f64,
+    pub seed: u64,
+    pub scene: SceneOptions,
+}
+
+pub fn scene(o: &SceneOptions) -> Result<Scene, String> {
+    let pos = match o.position.as_str() {
+        "front" => PaperPosition::Front,
+        "y-50" => PaperPosition::YMinus50,
+        "y+50" => PaperPosition::YPlus50,
+        other => return Err(format!("unknown position {other:?}: front, y-50 or y+50")),
+    };
+    let mut s = Scene::paper(pos);
+    if let Some(r) = o.radius_mm {
+        if let Some(p) = s.port.as_mut() {
+            p.radius_mm = r;
+        }
+    }
+    if let Some(d) = o.wall_distance_mm {
+        s.sensor.y_mm = s.wall_y_mm + d;
+        s.back_wall_y_mm = Some(s.sensor.y_mm + 1100.0);
+    }
+    if let Some(e) = o.yaw_error_deg {
+        s.yaw_error_deg = e;
+    }
+    if let Some(t) = o.tilt_deg {
+        s.tilt_x_deg = t;
+    }
+    if o.no_behind {
+        s.behind_mm = None;
+    }
+    if let Some(r) = o.rotations {
+        s.rotations_per_layer = r.max(1);
+    }
+    if let Some(dz) = o.layer_step_mm {
+        s.z_step_mm = dz;
+    }
+    if let Some(z) = o.z_start_mm {
+        s.z_start_mm = z;
+    }
+    if let Some(z) = o.z_end_mm {
+        s.z_end_mm = z;
+    }
+    if let Some(z) = o.port_z_mm {
+        if let Some(p) = s.port.as_mut() {
+            p.z_mm = z;
+        }
+    }
+    if o.no_port {
+        s.port = None;
+    }
+    if o.clutter {
+        // a corner to the left, a side wall to the right, a table edge in front
+        s.side_walls_x_mm = vec![60.0, 560.0];
+        s.side_wall_depth_mm = 600.0;
+        s.wall_x_range_mm = (60.0, 560.0);
+        s.boxes = vec![BoxFace {
+            y_mm: 120.0,
+            x_range_mm: (420.0, 520.0),
+            top_z_mm: 162.0,
+        }];
+    }
+    if o.ccw {
+        // bearing = yaw + angle: with yaw 90 the wall's foot is again near scan angle 180
+        s.sensor.direction = crate::engine::AngleDirection::Ccw;
+    }
+    if let Some(t) = o.tilt_sigma_deg {
+        s.sensor.tilt_sigma_deg = t;
+    }
+    Ok(s)
+}
+
+/// The locate request and truth for a scene and seed.
+pub fn request(o: &SceneOptions, seed: u64) -> Result<(LocateRequest, TruthDto), String> {
+    let s = scene(o)?;
+    let scan = s.render(seed);
+    let truth = s.truth();
+    // The paper rig: the port and the wall's foot near scan angle 180.
+    let req = LocateRequest {
+        scan: Some(ScanDto::from(&scan)),
+        capture_id: None,
+        method: None,
+        port: Some(PortDto {
+            window_deg: if o.no_window {
+                None
+            } else {
+                Some([152.0, 208.0])
+            },
+            radius_mm: Some(s.port.as_ref().map_or(20.0, |p| p.radius_mm)),
+        }),
+        reference: Some(ReferenceDto {
+            window_deg: [170.0, 190.0],
+            ideal_deg: 180.0,
+        }),
+        tolerance_mm: None,
+    };
+    let t = TruthDto {
+        port: truth.is_some(),
+        center_mm: truth.as_ref().map(|t| t.center_mm.into()),
+        radius_mm: truth.as_ref().map(|t| t.radius_mm),
+        normal: truth.as_ref().map(|t| t.normal.into()),
+        true_yaw_deg: s.sensor.yaw_deg + s.yaw_error_deg,
+        seed,
+        scene: o.clone(),
+    };
+    Ok((req, t))
+}

@@ -1,0 +1,98 @@
+//! Shared helpers of the integration tests: a real server on port 0.
+#![allow(dead_code)]
+
+use portloc::config::Config;
+use portloc::http::Application;
+use std::path::{Path, PathBuf};
+
+pub struct TestApp {
+    pub addr: std::net::SocketAddr,
+    pub base: String,
+    pub client: reqwest::Client,
+    pub _dir: tempfile::TempDir,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+}
+
+impl Drop for TestApp {
+    fn drop(&mut self) {
+        if let Some(s) = self.shutdown.take() {
+            let _ = s.send(());
+        }
+    }
+}
+
+/// Starts the real service on a free port with a fresh data dir.
+pub async fn spawn_app_with(mut f: impl FnMut(&mut Config)) -> TestApp {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut cfg = Config {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.path().to_path_buf(),
+        ..Config::default()
+    };
+    f(&mut cfg);
+    let app = Application::build(cfg).await.expect("the service starts");
+    let addr = app.local_addr();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(app.run_until(async move {
+        let _ = rx.await;
+    }));
+    TestApp {
+        addr,
+        base: format!("http://{addr}"),
+        client: reqwest::Client::builder().build().unwrap(),
+        _dir: dir,
+        shutdown: Some(tx),
+    }
+}
+
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with(|_| {}).await
+}
+
+pub fn fixtures_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+/// A fixture body: `name.json` or gzip-compressed `name.json.gz`.
+pub fn fixture(name: &str) -> Vec<u8> {
+    let dir = fixtures_dir();
+    let plain = dir.join(format!("{name}.json"));
+    if plain.exists() {
+        return std::fs::read(plain).unwrap();
+    }
+    let gz = std::fs::read(dir.join(format!("{name}.json.gz")))
+        .unwrap_or_else(|e| panic!("fixture {name}: {e}"));
+    let mut out = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&gz[..]), &mut out).unwrap();
+    out
+}
+
+pub fn truth(name: &str) -> serde_json::Value {
+    let p = fixtures_dir().join(format!("{name}.truth.json"));
+    serde_json::from_slice(&std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .unwrap()
+}
+
+/// The fixture index: name, group and whether a port must be found.
+pub fn index() -> Vec<serde_json::Value> {
+    let p = fixtures_dir().join("index.json");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+    v.as_array().unwrap().clone()
+}
+
+pub fn err3(resp: &serde_json::Value, truth: &serde_json::Value) -> ([f64; 3], f64) {
+    let c = &resp["center_mm"];
+    let t = &truth["center_mm"];
+    let e = [
+        c["x"].as_f64().unwrap() - t["x"].as_f64().unwrap(),
+        c["y"].as_f64().unwrap() - t["y"].as_f64().unwrap(),
+        c["z"].as_f64().unwrap() - t["z"].as_f64().unwrap(),
+    ];
+    (e, (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt())
+}
