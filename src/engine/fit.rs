@@ -55,6 +55,11 @@ pub struct FitParams {
     pub nominal_yaw_sigma_deg: f64,
     /// Wall and reference fits grow along their plane up to this half-angle.
     pub wall_grow_deg: f64,
+    /// Scale on the circle fit's covariance. Edge placements are not quite
+    /// independent errors uniform within their gaps (the footprint mixes
+    /// neighbours); the calibration study (tests/engine_calibration.rs)
+    /// measured this factor, and guards it.
+    pub fit_covariance_scale: f64,
 }
 
 impl Default for FitParams {
@@ -73,6 +78,7 @@ impl Default for FitParams {
             layer_z_sigma_mm: 0.15,
             nominal_yaw_sigma_deg: 0.05,
             wall_grow_deg: 50.0,
+            fit_covariance_scale: 1.6,
         }
     }
 }
@@ -470,6 +476,19 @@ struct Found {
     span_deg: (f64, f64),
 }
 
+impl Found {
+    /// The centre in the sensor frame (ccw), z up.
+    fn sensor_centre(&self) -> Vector3<f64> {
+        let (s, c) = self.wall.foot_angle.sin_cos();
+        let k = self.circle.circle;
+        Vector3::new(
+            c * self.wall.dist - s * k.cx,
+            s * self.wall.dist + c * k.cx,
+            k.cy,
+        )
+    }
+}
+
 fn analyse(
     scan: &Scan,
     rows: &[(f64, Vec<usize>)],
@@ -836,6 +855,20 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
             Err(r) => note(&mut reason, r),
         }
     }
+    // One port can show as several components (a row of edge pixels splits
+    // it): candidates that found the same circle are one port.
+    found.sort_by_key(|f| std::cmp::Reverse(f.circle.inlier.iter().filter(|u| **u).count()));
+    let mut distinct: Vec<Found> = Vec::new();
+    for f in found {
+        let c = f.sensor_centre();
+        if !distinct
+            .iter()
+            .any(|d| (d.sensor_centre() - c).norm() < d.circle.circle.r.max(f.circle.circle.r))
+        {
+            distinct.push(f);
+        }
+    }
+    let mut found = distinct;
     if found.len() > 1 {
         return Err(LocateError::PortNotFound(NotFound::Ambiguous(found.len())));
     }
@@ -875,7 +908,8 @@ fn to_location(
     let normal = -u_w;
 
     // Covariance in the (t, u, z) wall frame, then in the world.
-    let cov_fit = f.circle.cov;
+    let k = cfg.fit.fit_covariance_scale;
+    let cov_fit = f.circle.cov.map(|row| row.map(|v| v * k));
     let mut cw = Matrix3::zeros();
     cw[(0, 0)] = cov_fit[0][0];
     cw[(2, 2)] = cov_fit[1][1];

@@ -675,7 +675,7 @@ mod tests {
             let xy: Vec<(f64, f64)> = pts.iter().map(|p| (p.x, p.y)).collect();
             let t = taubin(&xy).unwrap();
             assert!(
-                (t.cx - c.cx).hypot(t.cy - c.cy) < 10.0 * tol.max(1e-3),
+                (t.cx - c.cx).hypot(t.cy - c.cy) < 10.0 * f64::max(tol, 1e-3),
                 "taubin case {k}: {t:?}"
             );
             let f = fit_circle(&pts, &CircleFitConfig::default()).unwrap();

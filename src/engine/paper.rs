@@ -14,9 +14,31 @@ use super::{
 };
 use nalgebra::{Matrix3, Vector3};
 
+/// How the screening rounds run. The paper's text: round 1 (one point in
+/// the hole) over every layer, then round 2 for a side still missing, and so
+/// on. The peer script instead tries 1..4 points at each layer in turn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Screening {
+    #[default]
+    Rounds,
+    LayerFirst,
+}
+
+/// Which layer the yaw comes from. The paper's: the layer at height H, or,
+/// where its reference window crosses the port, the nearest one that does
+/// not. The peer script's: the lowest layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum YawLayer {
+    #[default]
+    NearestClear,
+    Lowest,
+}
+
 /// The paper method's tunables. The defaults are the paper's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PaperParams {
+    pub screening: Screening,
+    pub yaw_layer: YawLayer,
     /// Eq. (2)/(3): a jump into the hole, mm.
     pub jump_mm: f64,
     /// Eq. (4)/(5): the adjacent layer is flat, mm.
@@ -30,6 +52,8 @@ pub struct PaperParams {
 impl Default for PaperParams {
     fn default() -> Self {
         PaperParams {
+            screening: Screening::Rounds,
+            yaw_layer: YawLayer::NearestClear,
             jump_mm: 15.0,
             flat_mm: 10.0,
             rotation: 0,
@@ -131,35 +155,62 @@ pub fn locate(
         })
     };
     // Rounds of 1, 2, 3 and 4 points in the hole; each side keeps its first hit.
-    let mut bottom: Option<Hit> = None;
-    let mut top: Option<Hit> = None;
-    for n in 1..=4usize {
-        if n + 1 >= n_nodes {
-            break;
-        }
-        for (slot, upward) in [(&mut bottom, true), (&mut top, false)] {
-            if slot.is_some() {
-                continue;
+    let search = |upward: bool, n: usize| -> Option<Hit> {
+        let order: Vec<usize> = if upward {
+            (1..n_layers).collect()
+        } else {
+            (0..n_layers - 1).rev().collect()
+        };
+        for i in order {
+            let k = if upward { i - 1 } else { i + 1 };
+            if let Some(j) =
+                (1..n_nodes.saturating_sub(n)).find(|&j| is_hole(i, j, n) && is_flat(k, j))
+            {
+                return Some(Hit { i, k, j, n });
             }
-            let order: Vec<usize> = if upward {
-                (1..n_layers).collect()
-            } else {
-                (0..n_layers - 1).rev().collect()
-            };
-            'layers: for i in order {
-                let k = if upward { i - 1 } else { i + 1 };
-                for j in 1..n_nodes - n {
-                    if is_hole(i, j, n) && is_flat(k, j) {
-                        *slot = Some(Hit { i, k, j, n });
-                        break 'layers;
-                    }
+        }
+        None
+    };
+    let layer_first = |upward: bool| -> Option<Hit> {
+        let order: Vec<usize> = if upward {
+            (1..n_layers).collect()
+        } else {
+            (0..n_layers - 1).rev().collect()
+        };
+        for i in order {
+            let k = if upward { i - 1 } else { i + 1 };
+            for n in 1..=4usize {
+                if n + 1 >= n_nodes {
+                    break;
+                }
+                if let Some(j) = (1..n_nodes - n).find(|&j| is_hole(i, j, n) && is_flat(k, j)) {
+                    return Some(Hit { i, k, j, n });
                 }
             }
         }
-        if bottom.is_some() && top.is_some() {
-            break;
+        None
+    };
+    let (bottom, top) = match p.screening {
+        Screening::Rounds => {
+            let (mut bottom, mut top) = (None, None);
+            for n in 1..=4usize {
+                if n + 1 >= n_nodes {
+                    break;
+                }
+                if bottom.is_none() {
+                    bottom = search(true, n);
+                }
+                if top.is_none() {
+                    top = search(false, n);
+                }
+                if bottom.is_some() && top.is_some() {
+                    break;
+                }
+            }
+            (bottom, top)
         }
-    }
+        Screening::LayerFirst => (layer_first(true), layer_first(false)),
+    };
     let (Some(b), Some(t)) = (bottom, top) else {
         return Err(LocateError::PortNotFound(NotFound::NoEdges));
     };
@@ -178,7 +229,9 @@ pub fn locate(
     // crosses the port, the nearest layer that does not.
     let (rlo, rhi) = reference.window_deg;
     let crosses = pa >= rlo && pa <= rhi;
-    let ref_layer = if crosses {
+    let ref_layer = if p.yaw_layer == YawLayer::Lowest {
+        0
+    } else if crosses {
         // the layers strictly between the two recorded sections see the port
         if (h - zs[b.k]) <= (zs[t.k] - h) {
             b.k

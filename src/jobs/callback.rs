@@ -1,0 +1,103 @@
+//! The job document, and delivery of completion callbacks.
+//!
+//! Delivery is durable: a finished job with a callback URL has its callback
+//! `pending` with a due time in the jobs table. The runner's callback task
+//! claims due callbacks (holding them for a while, so one replica delivers
+//! each), POSTs each in its own task, and records every attempt: delivered,
+//! retry later (exponential backoff with full jitter), or failed for good
+//! after the configured number of attempts. A crash between a job's end and
+//! its delivery only delays the callback.
+
+use super::runner::Inner;
+use super::JobStats;
+use crate::storage::{CallbackOutcome, JobRecord, JobStatus};
+use serde_json::{json, Value};
+use std::sync::Arc;
+use time::format_description::well_known::Rfc3339;
+use time::OffsetDateTime;
+
+fn rfc3339(t: Option<OffsetDateTime>) -> Value {
+    t.and_then(|t| t.format(&Rfc3339).ok())
+        .map_or(Value::Null, Value::String)
+}
+
+/// The public JSON document of a job (also the callback body).
+pub fn job_json(job: &JobRecord) -> Value {
+    let field = |name: &str| job.result.as_ref().and_then(|r| r.get(name)).cloned();
+    let callback = job.callback.url.as_ref().map(|url| {
+        json!({
+            "url": url,
+            "status": job.callback.status,
+            "attempts": job.callback.attempts,
+            "last_error": job.callback.last_error,
+        })
+    });
+    json!({
+        "id": job.id,
+        "status": job.status,
+        "attempts": job.attempts,
+        "max_attempts": job.max_attempts,
+        "created_at": rfc3339(Some(job.created_at)),
+        "started_at": rfc3339(job.started_at),
+        "finished_at": rfc3339(job.finished_at),
+        "cancel_requested": job.cancel_requested,
+        "positions": field("positions").unwrap_or_else(|| json!([])),
+        "fused": field("fused").unwrap_or(Value::Null),
+        "metrics": field("metrics").unwrap_or(Value::Null),
+        "error": if job.status == JobStatus::Failed { job.last_error.clone().unwrap_or(Value::Null) } else { Value::Null },
+        "callback": callback,
+    })
+}
+
+/// One delivery attempt of `job`'s callback, recorded on the job row.
+pub(crate) async fn deliver(inner: Arc<Inner>, job: JobRecord) {
+    let Some(url) = job.callback.url.clone() else {
+        return;
+    };
+    let cfg = &inner.config.callback;
+    let attempt = job.callback.attempts + 1;
+    let sent = inner
+        .http
+        .post(&url)
+        .header("x-portloc-job-id", &job.id)
+        .header("x-portloc-delivery-attempt", attempt.to_string())
+        .json(&job_json(&job))
+        .send()
+        .await;
+    let error = match sent {
+        Ok(response) if response.status().is_success() => None,
+        Ok(response) => Some(format!(
+            "the callback answered HTTP {}",
+            response.status().as_u16()
+        )),
+        Err(e) if e.is_timeout() => {
+            Some(format!("no answer within {} ms", cfg.timeout.as_millis()))
+        }
+        Err(e) => Some(format!("delivery failed: {}", e.without_url())),
+    };
+    let outcome = match error {
+        None => {
+            JobStats::bump(&inner.stats.callbacks_delivered);
+            CallbackOutcome::Delivered
+        }
+        Some(error) => {
+            JobStats::bump(&inner.stats.callback_failures);
+            tracing::warn!(job = %job.id, attempt, %error, "callback delivery failed");
+            if attempt >= cfg.max_attempts {
+                CallbackOutcome::Failed { error }
+            } else {
+                let delay = inner.jitter(&cfg.backoff, attempt);
+                CallbackOutcome::Retry {
+                    error,
+                    next_at: inner.storage.clock().now() + delay,
+                }
+            }
+        }
+    };
+    let id = job.id.clone();
+    inner
+        .persist("record a callback attempt", || {
+            inner.storage.record_callback(&id, outcome.clone())
+        })
+        .await;
+}

@@ -1,0 +1,612 @@
+//! The worker pool.
+
+use super::callback::deliver;
+use super::result::build_result;
+use super::{problem, Backoff, JobStats, PositionError, PositionLocator};
+use crate::storage::{Claimed, JobRecord, JobStatus, Storage, StorageError};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::Value;
+use std::future::Future;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::Notify;
+use tokio::task::JoinSet;
+use tokio::time::{interval, interval_at, Instant, MissedTickBehavior};
+use tokio_util::sync::CancellationToken;
+
+/// Callback delivery settings.
+#[derive(Debug, Clone)]
+pub struct CallbackConfig {
+    /// Timeout of one POST.
+    pub timeout: Duration,
+    /// Attempts before the callback is marked failed.
+    pub max_attempts: u32,
+    pub backoff: Backoff,
+    /// How often due callbacks are looked for (besides being woken).
+    pub poll_interval: Duration,
+    /// Deliveries in flight at once.
+    pub max_in_flight: u32,
+}
+
+impl Default for CallbackConfig {
+    fn default() -> Self {
+        CallbackConfig {
+            timeout: Duration::from_secs(5),
+            max_attempts: 5,
+            backoff: Backoff {
+                base: Duration::from_secs(1),
+                cap: Duration::from_secs(300),
+            },
+            poll_interval: Duration::from_secs(1),
+            max_in_flight: 16,
+        }
+    }
+}
+
+/// Worker pool settings.
+#[derive(Debug, Clone)]
+pub struct JobRunnerConfig {
+    /// Jobs executed at once.
+    pub concurrency: usize,
+    /// How long a claim holds a job without a heartbeat.
+    pub lease: Duration,
+    /// How often a running job's lease is extended; below `lease`.
+    pub heartbeat_interval: Duration,
+    /// How often idle workers look for work (besides being woken).
+    pub poll_interval: Duration,
+    /// Attempts a job gets: what the enqueuer should put in `NewJob::max_attempts`.
+    pub max_attempts: u32,
+    /// Delay before a job that failed transiently is tried again.
+    pub backoff: Backoff,
+    /// Seed of the jitter RNG; `None` seeds from the OS.
+    pub rng_seed: Option<u64>,
+    /// After shutdown, how long running jobs may go on before they are
+    /// handed back to the queue.
+    pub grace_period: Duration,
+    /// Prefix of the lease owner names (`<name>-w<n>`), for diagnostics.
+    pub worker_name: String,
+    pub callback: CallbackConfig,
+}
+
+impl Default for JobRunnerConfig {
+    fn default() -> Self {
+        JobRunnerConfig {
+            concurrency: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            lease: Duration::from_secs(30),
+            heartbeat_interval: Duration::from_secs(10),
+            poll_interval: Duration::from_secs(1),
+            max_attempts: 3,
+            backoff: Backoff {
+                base: Duration::from_secs(1),
+                cap: Duration::from_secs(60),
+            },
+            rng_seed: None,
+            grace_period: Duration::from_secs(20),
+            worker_name: format!(
+                "portloc-{}-{}",
+                std::process::id(),
+                crate::storage::new_id("")[..8].to_owned()
+            ),
+            callback: CallbackConfig::default(),
+        }
+    }
+}
+
+impl JobRunnerConfig {
+    /// Checks the settings fit together.
+    pub fn validate(&self) -> Result<(), RunnerError> {
+        let bad = |m: &str| Err(RunnerError::InvalidConfig(m.to_string()));
+        if self.concurrency == 0 {
+            return bad("concurrency must be at least 1");
+        }
+        if self.max_attempts == 0 || self.callback.max_attempts == 0 {
+            return bad("max_attempts must be at least 1");
+        }
+        if self.heartbeat_interval.is_zero() || self.heartbeat_interval >= self.lease {
+            return bad("heartbeat_interval must be positive and shorter than the lease");
+        }
+        if self.poll_interval.is_zero() || self.callback.poll_interval.is_zero() {
+            return bad("poll intervals must be positive");
+        }
+        if self.callback.timeout.is_zero() || self.callback.max_in_flight == 0 {
+            return bad("the callback timeout and max_in_flight must be positive");
+        }
+        if self.backoff.base > self.backoff.cap
+            || self.callback.backoff.base > self.callback.backoff.cap
+        {
+            return bad("a backoff base must not exceed its cap");
+        }
+        Ok(())
+    }
+}
+
+/// Why a runner could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum RunnerError {
+    #[error("invalid job runner configuration: {0}")]
+    InvalidConfig(String),
+    #[error("could not build the callback HTTP client: {0}")]
+    Http(#[from] reqwest::Error),
+}
+
+/// Wakes idle workers and the callback task at once (e.g. after an enqueue
+/// or a cancel) instead of at their next poll.
+#[derive(Debug, Clone)]
+pub struct JobWaker {
+    jobs: Arc<Notify>,
+    callbacks: Arc<Notify>,
+}
+
+impl JobWaker {
+    pub fn wake(&self) {
+        self.jobs.notify_one();
+        self.callbacks.notify_one();
+    }
+}
+
+/// A running worker pool. Stops when the shutdown token passed to
+/// [`JobRunner::spawn`] is cancelled: workers claim nothing more, running
+/// jobs go on for the grace period and whatever is unfinished then is
+/// released back to the queue (without spending an attempt).
+///
+/// Cancel the token, then `join` the runner. Dropping a `JobRunner` aborts
+/// its tasks at once: their jobs stay leased until the leases expire and
+/// another worker rescues them.
+pub struct JobRunner {
+    inner: Arc<Inner>,
+    tasks: JoinSet<()>,
+    grace: tokio::task::JoinHandle<()>,
+}
+
+pub(crate) struct Inner {
+    pub(crate) storage: Arc<dyn Storage>,
+    locator: Arc<dyn PositionLocator>,
+    pub(crate) config: JobRunnerConfig,
+    pub(crate) stats: Arc<JobStats>,
+    pub(crate) http: reqwest::Client,
+    shutdown: CancellationToken,
+    /// Cancelled when the grace period after shutdown is over.
+    hard_stop: CancellationToken,
+    wake_jobs: Arc<Notify>,
+    wake_callbacks: Arc<Notify>,
+    rng: Mutex<ChaCha8Rng>,
+}
+
+/// How executing a job's positions ended.
+enum Outcome {
+    /// All positions ran, or a cancel was asked for: record `result` as `status`.
+    Finished { status: JobStatus, result: Value },
+    /// A transient error: retry later (unless a cancel was asked for meanwhile).
+    Retry { error: Value, partial: Value },
+    /// The request cannot run at all.
+    Fail { error: Value },
+    /// The grace period ran out: hand the job back.
+    Release,
+    /// Another worker holds the job now: record nothing.
+    LeaseLost,
+}
+
+impl JobRunner {
+    /// Starts `config.concurrency` workers and the callback task on the
+    /// current tokio runtime.
+    pub fn spawn(
+        storage: Arc<dyn Storage>,
+        locator: Arc<dyn PositionLocator>,
+        config: JobRunnerConfig,
+        shutdown: CancellationToken,
+    ) -> Result<JobRunner, RunnerError> {
+        config.validate()?;
+        let http = reqwest::Client::builder()
+            .timeout(config.callback.timeout)
+            .redirect(reqwest::redirect::Policy::none())
+            .user_agent(concat!("portloc/", env!("CARGO_PKG_VERSION")))
+            .build()?;
+        let seed = config.rng_seed.unwrap_or_else(rand::random);
+        let inner = Arc::new(Inner {
+            storage,
+            locator,
+            stats: Arc::new(JobStats::default()),
+            http,
+            hard_stop: CancellationToken::new(),
+            wake_jobs: Arc::new(Notify::new()),
+            wake_callbacks: Arc::new(Notify::new()),
+            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
+            shutdown,
+            config,
+        });
+        let mut tasks = JoinSet::new();
+        for n in 0..inner.config.concurrency {
+            tasks.spawn(inner.clone().worker(n));
+        }
+        tasks.spawn(inner.clone().callback_loop());
+        let grace = {
+            let inner = inner.clone();
+            tokio::spawn(async move {
+                inner.shutdown.cancelled().await;
+                tokio::time::sleep(inner.config.grace_period).await;
+                inner.hard_stop.cancel();
+            })
+        };
+        Ok(JobRunner {
+            inner,
+            tasks,
+            grace,
+        })
+    }
+
+    /// The pool's counters.
+    pub fn stats(&self) -> Arc<JobStats> {
+        self.inner.stats.clone()
+    }
+
+    /// A handle that wakes idle workers.
+    pub fn waker(&self) -> JobWaker {
+        JobWaker {
+            jobs: self.inner.wake_jobs.clone(),
+            callbacks: self.inner.wake_callbacks.clone(),
+        }
+    }
+
+    /// Waits until every worker has stopped: after the shutdown token was
+    /// cancelled, at most about the grace period (plus the last writes).
+    pub async fn join(mut self) {
+        while let Some(done) = self.tasks.join_next().await {
+            if let Err(e) = done {
+                tracing::error!(error = %e, "a job runner task failed");
+            }
+        }
+        self.inner.hard_stop.cancel();
+        self.grace.abort();
+    }
+}
+
+impl Inner {
+    /// A full-jitter delay of the `attempt`-th retry.
+    pub(crate) fn jitter(&self, backoff: &Backoff, attempt: u32) -> Duration {
+        let mut rng = self.rng.lock().unwrap_or_else(|e| e.into_inner());
+        backoff.delay(attempt, &mut *rng)
+    }
+
+    /// Runs a storage write, trying again a few times on a database error
+    /// (a lost lease is an answer, not an error). `None` if it never worked.
+    pub(crate) async fn persist<T, F, Fut>(&self, what: &str, mut op: F) -> Option<T>
+    where
+        F: FnMut() -> Fut,
+        Fut: Future<Output = Result<T, StorageError>>,
+    {
+        let mut pause = Duration::from_millis(100);
+        for attempt in 1..=4 {
+            match op().await {
+                Ok(v) => return Some(v),
+                Err(e) if attempt < 4 => {
+                    tracing::warn!(error = %e, attempt, "could not {what}; trying again");
+                    tokio::time::sleep(pause).await;
+                    pause *= 4;
+                }
+                Err(e) => tracing::error!(error = %e, "could not {what}"),
+            }
+        }
+        None
+    }
+
+    async fn worker(self: Arc<Self>, n: usize) {
+        let owner = format!("{}-w{n}", self.config.worker_name);
+        let mut tick = interval(self.config.poll_interval);
+        tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        while !self.shutdown.is_cancelled() {
+            match self.storage.claim(&owner, self.config.lease).await {
+                Ok(Some(claimed)) => {
+                    self.run(claimed).await;
+                    continue;
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!(error = %e, worker = %owner, "could not claim a job"),
+            }
+            tokio::select! {
+                _ = tick.tick() => {}
+                _ = self.wake_jobs.notified() => {}
+                _ = self.shutdown.cancelled() => break,
+            }
+        }
+    }
+
+    /// Executes a claimed job and records how it ended.
+    async fn run(&self, claimed: Claimed) {
+        let Claimed {
+            job,
+            lease_token: token,
+            rescued,
+            exhausted,
+        } = claimed;
+        self.stats.running.fetch_add(1, Ordering::Relaxed);
+        let _running = scopeguard(|| {
+            self.stats.running.fetch_sub(1, Ordering::Relaxed);
+        });
+        if rescued {
+            JobStats::bump(&self.stats.rescues);
+            tracing::info!(job = %job.id, attempts = job.attempts, "rescued a job whose lease had expired");
+        }
+        let outcome = if exhausted {
+            Outcome::Fail {
+                error: problem(
+                    "lease-expired",
+                    "the job's worker stopped",
+                    "every attempt of this job ended with its worker's lease expiring",
+                ),
+            }
+        } else {
+            let stop_heartbeat = CancellationToken::new();
+            let lost = CancellationToken::new();
+            let heartbeat = tokio::spawn(heartbeat(
+                self.storage.clone(),
+                job.id.clone(),
+                token.clone(),
+                self.config.lease,
+                self.config.heartbeat_interval,
+                stop_heartbeat.clone(),
+                lost.clone(),
+            ));
+            let outcome = self.execute(&job, &token, &lost).await;
+            stop_heartbeat.cancel();
+            if let Err(e) = heartbeat.await {
+                tracing::error!(error = %e, "a heartbeat task failed");
+            }
+            outcome
+        };
+        self.record(&job, &token, outcome).await;
+    }
+
+    async fn execute(&self, job: &JobRecord, token: &str, lost: &CancellationToken) -> Outcome {
+        let request = Arc::new(job.request.clone());
+        let count = match request.get("positions").and_then(Value::as_array) {
+            Some(p) if !p.is_empty() => p.len(),
+            _ => {
+                return Outcome::Fail {
+                    error: problem(
+                        "invalid-request",
+                        "the job has no positions",
+                        "positions must be a non-empty array",
+                    ),
+                }
+            }
+        };
+        let mut outcomes: Vec<Result<Value, PositionError>> = Vec::with_capacity(count);
+        for index in 0..count {
+            if lost.is_cancelled() {
+                return Outcome::LeaseLost;
+            }
+            if self.hard_stop.is_cancelled() {
+                return Outcome::Release;
+            }
+            match self.storage.get_job(&job.id).await {
+                Ok(Some(now))
+                    if now.status != JobStatus::Running
+                        || now.lease_token.as_deref() != Some(token) =>
+                {
+                    return Outcome::LeaseLost;
+                }
+                Ok(Some(now)) if now.cancel_requested => {
+                    return Outcome::Finished {
+                        status: JobStatus::Cancelled,
+                        result: build_result(&request, &outcomes),
+                    };
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => return Outcome::LeaseLost,
+                Err(e) => {
+                    tracing::warn!(job = %job.id, error = %e, "could not check the job for a cancel request")
+                }
+            }
+            let locate = {
+                let locator = self.locator.clone();
+                let request = request.clone();
+                tokio::spawn(async move { locator.locate_position(&request, index).await })
+            };
+            let abort = locate.abort_handle();
+            let located = tokio::select! {
+                r = locate => r,
+                _ = lost.cancelled() => { abort.abort(); return Outcome::LeaseLost; }
+                _ = self.hard_stop.cancelled() => { abort.abort(); return Outcome::Release; }
+            };
+            match located {
+                Ok(Err(PositionError::Transient(message))) => {
+                    let error = serde_json::json!({
+                        "type": "urn:portloc:job-error:transient",
+                        "title": "a position failed transiently",
+                        "detail": message,
+                        "position": index,
+                    });
+                    return Outcome::Retry {
+                        error,
+                        partial: build_result(&request, &outcomes),
+                    };
+                }
+                Ok(outcome) => outcomes.push(outcome),
+                Err(e) => {
+                    tracing::error!(job = %job.id, index, error = %e, "locating a position panicked");
+                    outcomes.push(Err(PositionError::Invalid(problem(
+                        "internal",
+                        "internal error",
+                        "locating this position failed unexpectedly",
+                    ))));
+                }
+            }
+        }
+        Outcome::Finished {
+            status: JobStatus::Succeeded,
+            result: build_result(&request, &outcomes),
+        }
+    }
+
+    async fn record(&self, job: &JobRecord, token: &str, outcome: Outcome) {
+        let id = job.id.as_str();
+        match outcome {
+            Outcome::Finished { status, result } => self.finish(job, token, &result, status).await,
+            Outcome::Retry { error, partial } => {
+                let cancel =
+                    matches!(self.storage.get_job(id).await, Ok(Some(j)) if j.cancel_requested);
+                if cancel {
+                    return self
+                        .finish(job, token, &partial, JobStatus::Cancelled)
+                        .await;
+                }
+                let retry_at =
+                    self.storage.clock().now() + self.jitter(&self.config.backoff, job.attempts);
+                let status = self
+                    .persist("record a failed attempt", || {
+                        self.storage.fail_attempt(id, token, &error, Some(retry_at))
+                    })
+                    .await;
+                match status {
+                    Some(Some(JobStatus::Queued)) => {
+                        JobStats::bump(&self.stats.retries);
+                        tracing::info!(job = id, attempts = job.attempts, %retry_at, "a job failed transiently; retrying later");
+                    }
+                    Some(Some(_)) => self.ended(job, JobStatus::Failed),
+                    Some(None) => {
+                        tracing::warn!(job = id, "lost the lease before recording a failed attempt")
+                    }
+                    None => {}
+                }
+            }
+            Outcome::Fail { error } => {
+                match self
+                    .persist("record a failed job", || {
+                        self.storage.fail_attempt(id, token, &error, None)
+                    })
+                    .await
+                {
+                    Some(Some(_)) => self.ended(job, JobStatus::Failed),
+                    Some(None) => {
+                        tracing::warn!(job = id, "lost the lease before recording a failure")
+                    }
+                    None => {}
+                }
+            }
+            Outcome::Release => match self
+                .persist("release a job", || self.storage.release(id, token))
+                .await
+            {
+                Some(true) => {
+                    JobStats::bump(&self.stats.released);
+                    tracing::info!(job = id, "handed an unfinished job back at shutdown");
+                }
+                Some(false) => tracing::warn!(job = id, "lost the lease before releasing the job"),
+                None => {}
+            },
+            Outcome::LeaseLost => {
+                tracing::warn!(job = id, "lost the lease; another worker has the job")
+            }
+        }
+    }
+
+    async fn finish(&self, job: &JobRecord, token: &str, result: &Value, status: JobStatus) {
+        match self
+            .persist("record a job's result", || {
+                self.storage.complete(&job.id, token, result, status)
+            })
+            .await
+        {
+            Some(true) => self.ended(job, status),
+            Some(false) => {
+                tracing::warn!(job = %job.id, "lost the lease before recording the result")
+            }
+            None => {}
+        }
+    }
+
+    /// Counts a job that ended and hurries its callback.
+    fn ended(&self, job: &JobRecord, status: JobStatus) {
+        let counter = match status {
+            JobStatus::Succeeded => &self.stats.succeeded,
+            JobStatus::Cancelled => &self.stats.cancelled,
+            _ => &self.stats.failed,
+        };
+        JobStats::bump(counter);
+        if job.callback.url.is_some() {
+            self.wake_callbacks.notify_one();
+        }
+    }
+
+    /// Claims due callbacks and delivers each in its own task.
+    async fn callback_loop(self: Arc<Self>) {
+        let cfg = self.config.callback.clone();
+        // Held long enough for the POST to time out and the outcome to be written.
+        let hold = cfg.timeout * 2 + Duration::from_secs(10);
+        let mut tick = interval(cfg.poll_interval);
+        tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        let mut in_flight = JoinSet::new();
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {}
+                _ = self.wake_callbacks.notified() => {}
+                _ = self.shutdown.cancelled() => break,
+            }
+            while in_flight.try_join_next().is_some() {}
+            let room = cfg.max_in_flight.saturating_sub(in_flight.len() as u32);
+            if room == 0 {
+                continue;
+            }
+            match self.storage.claim_callbacks(room, hold).await {
+                Ok(due) => {
+                    for job in due {
+                        in_flight.spawn(deliver(self.clone(), job));
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "could not look for due callbacks"),
+            }
+        }
+        // Shutting down: let deliveries under way end within the grace period;
+        // any cut short stays pending and is delivered after a restart.
+        tokio::select! {
+            _ = async { while in_flight.join_next().await.is_some() {} } => {}
+            _ = self.hard_stop.cancelled() => in_flight.abort_all(),
+        }
+    }
+}
+
+/// Extends a job's lease every `every` until stopped; cancels `lost` when
+/// the lease turns out to be gone.
+async fn heartbeat(
+    storage: Arc<dyn Storage>,
+    job_id: String,
+    token: String,
+    lease: Duration,
+    every: Duration,
+    stop: CancellationToken,
+    lost: CancellationToken,
+) {
+    let mut tick = interval_at(Instant::now() + every, every);
+    tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            _ = tick.tick() => {}
+        }
+        match storage.heartbeat(&job_id, &token, lease).await {
+            Ok(true) => {}
+            Ok(false) => {
+                tracing::warn!(job = %job_id, "the job's lease was lost");
+                lost.cancel();
+                return;
+            }
+            // The lease may well still be ours: try again at the next beat.
+            Err(e) => tracing::warn!(job = %job_id, error = %e, "heartbeat failed"),
+        }
+    }
+}
+
+/// Runs `f` when dropped.
+fn scopeguard<F: FnOnce()>(f: F) -> impl Drop {
+    struct Guard<F: FnOnce()>(Option<F>);
+    impl<F: FnOnce()> Drop for Guard<F> {
+        fn drop(&mut self) {
+            if let Some(f) = self.0.take() {
+                f();
+            }
+        }
+    }
+    Guard(Some(f))
+}

@@ -1,0 +1,893 @@
+//! Durable storage: captures, the job queue and idempotency keys.
+//!
+//! One object-safe trait, [`Storage`], with two implementations:
+//! [`SqliteStorage`] (the embedded default: one file in a data directory, WAL,
+//! migrations applied at start) and [`PgStorage`] (PostgreSQL, for several
+//! replicas sharing one queue). Both run the same SQL where the dialects
+//! agree (`$n` parameters work on both) and differ only where they must: how
+//! a job is claimed (`FOR UPDATE SKIP LOCKED` on PostgreSQL, one `BEGIN
+//! IMMEDIATE` transaction on SQLite) and how writers are serialised.
+//!
+//! Conventions shared by both backends:
+//! - times are stored as microseconds since the Unix epoch (UTC) and every
+//!   time written comes from the storage's [`Clock`];
+//! - JSON documents (job requests, results, errors) are stored as text;
+//! - ids are opaque: a prefix and 128 random bits in hex (`cap_…`, `job_…`);
+//!   no filesystem path is ever derived from any of them;
+//! - list cursors are opaque strings encoding `(created_at, id)`.
+
+mod clock;
+mod postgres;
+mod sql;
+mod sqlite;
+
+pub use clock::{Clock, ManualClock, SystemClock};
+pub use postgres::PgStorage;
+pub use sqlite::SqliteStorage;
+
+use rand::RngCore;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::sync::Arc;
+use std::time::Duration;
+use time::OffsetDateTime;
+
+/// Largest page a list call returns.
+pub const MAX_PAGE: u32 = 1000;
+/// The shortest time an idempotency key is kept.
+pub const MIN_IDEMPOTENCY_RETENTION: Duration = Duration::from_secs(24 * 3600);
+/// A key reservation (`processing`) older than this is taken to be abandoned
+/// (its request died between reserving the key and inserting the job) and may
+/// be taken over by a new request with the same key and body.
+pub const IDEMPOTENCY_RESERVATION_TIMEOUT: Duration = Duration::from_secs(60);
+/// Longest accepted idempotency key, in bytes.
+pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
+
+/// Everything that can go wrong in the storage layer.
+#[derive(Debug, thiserror::Error)]
+pub enum StorageError {
+    #[error("database error: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("migration error: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("i/o error: {0}")]
+    Io(#[from] std::io::Error),
+    /// `queued + running >= max_queue`: the job was not enqueued.
+    #[error("the job queue is full ({depth} queued or running, at most {max})")]
+    QueueFull { depth: u64, max: u64 },
+    /// The idempotency key was used before with a different request body.
+    #[error("the idempotency key was already used with a different request body")]
+    IdempotencyMismatch,
+    /// The original request with this idempotency key is still being processed.
+    #[error("a request with this idempotency key is still being processed")]
+    IdempotencyInFlight,
+    #[error("invalid cursor")]
+    InvalidCursor,
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+    /// A stored row that cannot be read back (bad JSON, bad status, bad time).
+    #[error("corrupt stored data: {0}")]
+    Corrupt(String),
+}
+
+pub type Result<T, E = StorageError> = std::result::Result<T, E>;
+
+/// A capture to store. The storage computes its sha256 and size itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NewCapture {
+    pub layers: u64,
+    pub samples: u64,
+    /// The canonical JSON of the scan; opaque to the storage.
+    pub body: Vec<u8>,
+}
+
+/// A stored capture's metadata.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct CaptureMeta {
+    pub id: String,
+    #[serde(with = "time::serde::rfc3339")]
+    pub created_at: OffsetDateTime,
+    pub layers: u64,
+    pub samples: u64,
+    /// Lower-case hex sha256 of the body.
+    pub sha256: String,
+    pub size_bytes: u64,
+}
+
+/// A stored capture with its body.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Capture {
+    pub meta: CaptureMeta,
+    pub body: Vec<u8>,
+}
+
+/// What [`Storage::delete_capture`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CaptureDeletion {
+    Deleted,
+    NotFound,
+    /// Not deleted: a queued or running job refers to it.
+    Referenced,
+}
+
+/// One page of a newest-first list.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    /// Pass back to get the next page; `None` on the last page.
+    pub next_cursor: Option<String>,
+}
+
+/// A job's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    /// Succeeded, failed or cancelled: the job will not change any more.
+    pub fn is_finished(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled
+        )
+    }
+}
+
+impl std::fmt::Display for JobStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for JobStatus {
+    type Err = StorageError;
+    fn from_str(s: &str) -> Result<Self> {
+        JobStatus::ALL
+            .into_iter()
+            .find(|st| st.as_str() == s)
+            .ok_or_else(|| StorageError::InvalidArgument(format!("unknown job status {s:?}")))
+    }
+}
+
+/// Delivery state of a job's completion callback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CallbackStatus {
+    /// The job has no callback URL.
+    None,
+    /// Not delivered yet (the job may still be running).
+    Pending,
+    Delivered,
+    /// Every delivery attempt failed.
+    Failed,
+}
+
+impl CallbackStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CallbackStatus::None => "none",
+            CallbackStatus::Pending => "pending",
+            CallbackStatus::Delivered => "delivered",
+            CallbackStatus::Failed => "failed",
+        }
+    }
+}
+
+impl std::str::FromStr for CallbackStatus {
+    type Err = StorageError;
+    fn from_str(s: &str) -> Result<Self> {
+        [
+            CallbackStatus::None,
+            CallbackStatus::Pending,
+            CallbackStatus::Delivered,
+            CallbackStatus::Failed,
+        ]
+        .into_iter()
+        .find(|st| st.as_str() == s)
+        .ok_or_else(|| StorageError::InvalidArgument(format!("unknown callback status {s:?}")))
+    }
+}
+
+/// A job's callback bookkeeping.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CallbackState {
+    pub url: Option<String>,
+    pub status: CallbackStatus,
+    pub attempts: u32,
+    pub last_error: Option<String>,
+    /// When the next delivery attempt is due (`None` until the job finished).
+    pub next_at: Option<OffsetDateTime>,
+}
+
+/// A job row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRecord {
+    pub id: String,
+    pub status: JobStatus,
+    /// Times the job was claimed (a released attempt is given back).
+    pub attempts: u32,
+    pub max_attempts: u32,
+    /// Times the job was taken over from a worker whose lease had expired.
+    pub rescues: u32,
+    pub created_at: OffsetDateTime,
+    pub started_at: Option<OffsetDateTime>,
+    pub finished_at: Option<OffsetDateTime>,
+    /// The earliest time the job may be claimed (backoff after a failure).
+    pub run_at: OffsetDateTime,
+    pub lease_owner: Option<String>,
+    pub lease_token: Option<String>,
+    pub lease_expires_at: Option<OffsetDateTime>,
+    /// The job's request body.
+    pub request: serde_json::Value,
+    /// The final result, `None` until the job has finished.
+    pub result: Option<serde_json::Value>,
+    /// The error of the last failed attempt.
+    pub last_error: Option<serde_json::Value>,
+    pub cancel_requested: bool,
+    pub idempotency_key: Option<String>,
+    pub callback: CallbackState,
+}
+
+/// An idempotency key of an enqueue, with the sha256 (hex) of the request body.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Idempotency {
+    pub key: String,
+    pub request_sha256: String,
+}
+
+/// A job to enqueue.
+///
+/// The capture ids the job refers to (`positions[].capture_id`) and its
+/// callback URL (`callback_url`) are read from `request` by the storage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewJob {
+    pub request: serde_json::Value,
+    /// At least 1.
+    pub max_attempts: u32,
+    /// Refuse with [`StorageError::QueueFull`] when `queued + running >= max_queue`.
+    pub max_queue: u64,
+    pub idempotency: Option<Idempotency>,
+}
+
+/// The outcome of an enqueue.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Enqueued {
+    pub job: JobRecord,
+    /// True when an earlier job with the same idempotency key and body was
+    /// returned instead of a new one.
+    pub replayed: bool,
+}
+
+/// A job claimed by a worker.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Claimed {
+    /// The job as it is now (status running, attempts counted).
+    pub job: JobRecord,
+    /// The token of this lease: heartbeat, complete, fail and release need it.
+    pub lease_token: String,
+    /// The job was taken from a worker whose lease had expired.
+    pub rescued: bool,
+    /// A rescued job that had already used all its attempts: the claimer
+    /// should record it failed at once (`fail_attempt` with no retry).
+    pub exhausted: bool,
+}
+
+/// Numbers of queued and running jobs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct QueueDepth {
+    pub queued: u64,
+    pub running: u64,
+}
+
+/// The outcome of one callback delivery attempt.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CallbackOutcome {
+    Delivered,
+    /// Failed; try again at `next_at`.
+    Retry {
+        error: String,
+        next_at: OffsetDateTime,
+    },
+    /// Failed for good.
+    Failed {
+        error: String,
+    },
+}
+
+/// How long finished things are kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RetentionPolicy {
+    /// Finished jobs (whose callback is no longer pending), by finish time.
+    pub finished_jobs: Duration,
+    /// Captures that no queued or running job refers to, by creation time.
+    pub captures: Duration,
+    /// Idempotency keys, by creation time; never less than 24 h
+    /// ([`MIN_IDEMPOTENCY_RETENTION`]) whatever is asked.
+    pub idempotency_keys: Duration,
+}
+
+/// What a prune removed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct PruneStats {
+    pub jobs: u64,
+    pub captures: u64,
+    pub idempotency_keys: u64,
+}
+
+/// Pool and clock settings shared by both backends.
+#[derive(Debug, Clone)]
+pub struct StorageOptions {
+    pub clock: Arc<dyn Clock>,
+    /// Most connections the pool opens (SQLite: readers; it has one writer).
+    pub max_connections: u32,
+    /// How long a call waits for a free connection before failing.
+    pub acquire_timeout: Duration,
+}
+
+impl Default for StorageOptions {
+    fn default() -> Self {
+        StorageOptions {
+            clock: Arc::new(SystemClock),
+            max_connections: 8,
+            acquire_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// The storage layer. Object safe: the service holds an `Arc<dyn Storage>`.
+///
+/// Job state changes made by a worker (`heartbeat`, `complete`,
+/// `fail_attempt`, `release`) are conditional on the lease token that
+/// `claim` handed out and on the job still running: once a lease is lost
+/// (expired and rescued by another worker) its holder can change nothing,
+/// so a job's result is recorded exactly once.
+#[async_trait::async_trait]
+pub trait Storage: Send + Sync + 'static {
+    /// `"sqlite"` or `"postgres"`.
+    fn backend(&self) -> &'static str;
+    /// The clock every stored time comes from.
+    fn clock(&self) -> Arc<dyn Clock>;
+    /// Readiness: one round trip to the database.
+    async fn ping(&self) -> Result<()>;
+    /// Closes the connection pools; later calls fail. For a clean shutdown,
+    /// after the job runner has stopped.
+    async fn close(&self);
+
+    /// Stores a capture in one statement: after a crash it exists whole or not at all.
+    async fn put_capture(&self, capture: NewCapture) -> Result<CaptureMeta>;
+    async fn get_capture(&self, id: &str) -> Result<Option<Capture>>;
+    async fn get_capture_meta(&self, id: &str) -> Result<Option<CaptureMeta>>;
+    /// Newest first; `limit` in 1..=1000.
+    async fn list_captures(&self, cursor: Option<&str>, limit: u32) -> Result<Page<CaptureMeta>>;
+    /// Deletes a capture unless a queued or running job refers to it.
+    async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion>;
+
+    /// Enqueues a job (see [`NewJob`] and the idempotency rules on
+    /// [`StorageError::IdempotencyMismatch`] and [`StorageError::IdempotencyInFlight`]).
+    async fn enqueue(&self, job: NewJob) -> Result<Enqueued>;
+    async fn get_job(&self, id: &str) -> Result<Option<JobRecord>>;
+    /// Newest first, optionally of one status; `limit` in 1..=1000.
+    async fn list_jobs(
+        &self,
+        status: Option<JobStatus>,
+        cursor: Option<&str>,
+        limit: u32,
+    ) -> Result<Page<JobRecord>>;
+    async fn queue_depth(&self) -> Result<QueueDepth>;
+
+    /// Atomically takes the oldest eligible job (queued with `run_at <= now`,
+    /// or running with an expired lease: a rescue) and gives it a fresh lease
+    /// of `lease` for `owner`. Counts an attempt (not past `max_attempts`).
+    async fn claim(&self, owner: &str, lease: Duration) -> Result<Option<Claimed>>;
+    /// Extends the lease to `now + lease`; false if the lease was lost.
+    async fn heartbeat(&self, job_id: &str, lease_token: &str, lease: Duration) -> Result<bool>;
+    /// Records the final result (`status` succeeded or cancelled) while the
+    /// token still holds the lease; false (and nothing written) otherwise.
+    async fn complete(
+        &self,
+        job_id: &str,
+        lease_token: &str,
+        result: &serde_json::Value,
+        status: JobStatus,
+    ) -> Result<bool>;
+    /// Records a failed attempt: queued again at `retry_at` while attempts are
+    /// left (and no cancel was asked for), else failed. `retry_at = None`
+    /// fails the job for good. Returns the new status, `None` if the lease was lost.
+    async fn fail_attempt(
+        &self,
+        job_id: &str,
+        lease_token: &str,
+        error: &serde_json::Value,
+        retry_at: Option<OffsetDateTime>,
+    ) -> Result<Option<JobStatus>>;
+    /// Hands a running job back to the queue without spending an attempt
+    /// (graceful shutdown). False if the lease was lost.
+    async fn release(&self, job_id: &str, lease_token: &str) -> Result<bool>;
+    /// Queued: cancelled at once (it never runs). Running: `cancel_requested`
+    /// is set and its worker stops at the next position. Finished: unchanged.
+    /// Returns the job after the change, `None` if there is no such job.
+    async fn request_cancel(&self, job_id: &str) -> Result<Option<JobRecord>>;
+
+    /// Takes up to `limit` finished jobs whose callback delivery is due and
+    /// holds them for `lease` (no other caller gets them meanwhile).
+    async fn claim_callbacks(&self, limit: u32, lease: Duration) -> Result<Vec<JobRecord>>;
+    /// Records one delivery attempt of a job's callback; false if the
+    /// callback was not pending.
+    async fn record_callback(&self, job_id: &str, outcome: CallbackOutcome) -> Result<bool>;
+
+    /// Deletes what is older than the policy allows (see [`RetentionPolicy`]);
+    /// a capture that a queued or running job refers to is never deleted.
+    async fn prune(&self, policy: RetentionPolicy) -> Result<PruneStats>;
+}
+
+// ---------------------------------------------------------------------------
+// Helpers shared by both backends.
+
+/// A new opaque id: `prefix` + 128 random bits in lower-case hex.
+pub(crate) fn new_id(prefix: &str) -> String {
+    let mut bytes = [0u8; 16];
+    rand::rngs::OsRng.fill_bytes(&mut bytes);
+    format!("{prefix}{}", hex::encode(bytes))
+}
+
+/// Lower-case hex sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+pub(crate) fn to_us(t: OffsetDateTime) -> i64 {
+    // i64 microseconds cover ±292 000 years.
+    (t.unix_timestamp_nanos() / 1000) as i64
+}
+
+pub(crate) fn from_us(us: i64) -> Result<OffsetDateTime> {
+    OffsetDateTime::from_unix_timestamp_nanos(i128::from(us) * 1000)
+        .map_err(|e| StorageError::Corrupt(format!("time {us}: {e}")))
+}
+
+pub(crate) fn duration_us(d: Duration) -> i64 {
+    i64::try_from(d.as_micros()).unwrap_or(i64::MAX)
+}
+
+pub(crate) fn check_limit(limit: u32) -> Result<i64> {
+    if (1..=MAX_PAGE).contains(&limit) {
+        Ok(i64::from(limit))
+    } else {
+        Err(StorageError::InvalidArgument(format!(
+            "limit must be in 1..={MAX_PAGE}, got {limit}"
+        )))
+    }
+}
+
+/// A decoded list cursor: the `(created_at, id)` of the last item returned.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct Cursor {
+    pub created_us: i64,
+    pub id: String,
+}
+
+impl Cursor {
+    /// Opaque (hex) encoding of `(created_us, id)`.
+    pub(crate) fn encode(created_us: i64, id: &str) -> String {
+        hex::encode(format!("{created_us}:{id}"))
+    }
+
+    /// Decodes a cursor of items whose ids start with `prefix`.
+    pub(crate) fn decode(s: &str, prefix: &str) -> Result<Cursor> {
+        let bytes = hex::decode(s).map_err(|_| StorageError::InvalidCursor)?;
+        let text = String::from_utf8(bytes).map_err(|_| StorageError::InvalidCursor)?;
+        let (us, id) = text.split_once(':').ok_or(StorageError::InvalidCursor)?;
+        let created_us = us.parse::<i64>().map_err(|_| StorageError::InvalidCursor)?;
+        let ok_id = id.len() == prefix.len() + 32
+            && id.starts_with(prefix)
+            && id[prefix.len()..].bytes().all(|b| b.is_ascii_hexdigit());
+        if !ok_id {
+            return Err(StorageError::InvalidCursor);
+        }
+        Ok(Cursor {
+            created_us,
+            id: id.to_string(),
+        })
+    }
+}
+
+/// Splits a fetched `limit + 1` rows into a page.
+pub(crate) fn paginate<T>(
+    mut items: Vec<T>,
+    limit: i64,
+    key: impl Fn(&T) -> (i64, &str),
+) -> Page<T> {
+    let limit = limit as usize;
+    let next_cursor = if items.len() > limit {
+        items.truncate(limit);
+        items.last().map(|last| {
+            let (us, id) = key(last);
+            Cursor::encode(us, id)
+        })
+    } else {
+        None
+    };
+    Page { items, next_cursor }
+}
+
+/// The capture ids a job request refers to (`positions[].capture_id`), each once.
+pub fn referenced_capture_ids(request: &serde_json::Value) -> Vec<String> {
+    let mut ids: Vec<String> = request
+        .get("positions")
+        .and_then(|p| p.as_array())
+        .into_iter()
+        .flatten()
+        .filter_map(|p| p.get("capture_id").and_then(|c| c.as_str()))
+        .map(str::to_string)
+        .collect();
+    ids.sort();
+    ids.dedup();
+    ids
+}
+
+/// The callback URL of a job request, if any.
+pub(crate) fn callback_url(request: &serde_json::Value) -> Option<String> {
+    request
+        .get("callback_url")
+        .and_then(|u| u.as_str())
+        .map(str::to_string)
+}
+
+pub(crate) fn validate_new_job(job: &NewJob) -> Result<()> {
+    if job.max_attempts == 0 {
+        return Err(StorageError::InvalidArgument(
+            "max_attempts must be at least 1".into(),
+        ));
+    }
+    if let Some(idem) = &job.idempotency {
+        let key_ok = !idem.key.is_empty()
+            && idem.key.len() <= MAX_IDEMPOTENCY_KEY_LEN
+            && idem.key.bytes().all(|b| (0x21..=0x7e).contains(&b));
+        if !key_ok {
+            return Err(StorageError::InvalidArgument(format!(
+                "an idempotency key is 1..={MAX_IDEMPOTENCY_KEY_LEN} visible ASCII characters"
+            )));
+        }
+        if idem.request_sha256.len() != 64
+            || !idem.request_sha256.bytes().all(|b| b.is_ascii_hexdigit())
+        {
+            return Err(StorageError::InvalidArgument(
+                "request_sha256 must be 64 hex digits".into(),
+            ));
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn parse_json(what: &str, text: &str) -> Result<serde_json::Value> {
+    serde_json::from_str(text).map_err(|e| StorageError::Corrupt(format!("{what}: {e}")))
+}
+
+fn to_u32(what: &str, v: i64) -> Result<u32> {
+    u32::try_from(v).map_err(|_| StorageError::Corrupt(format!("{what} = {v}")))
+}
+
+fn to_u64(what: &str, v: i64) -> Result<u64> {
+    u64::try_from(v).map_err(|_| StorageError::Corrupt(format!("{what} = {v}")))
+}
+
+/// A capture metadata row as stored.
+pub(crate) struct CaptureRow {
+    pub id: String,
+    pub created_at_us: i64,
+    pub layers: i64,
+    pub samples: i64,
+    pub sha256: String,
+    pub size_bytes: i64,
+}
+
+impl CaptureRow {
+    pub(crate) fn into_meta(self) -> Result<CaptureMeta> {
+        Ok(CaptureMeta {
+            created_at: from_us(self.created_at_us)?,
+            layers: to_u64("layers", self.layers)?,
+            samples: to_u64("samples", self.samples)?,
+            size_bytes: to_u64("size_bytes", self.size_bytes)?,
+            id: self.id,
+            sha256: self.sha256,
+        })
+    }
+}
+
+/// Checks a stored body against its recorded hash and size.
+pub(crate) fn verified_capture(meta: CaptureMeta, body: Vec<u8>) -> Result<Capture> {
+    if body.len() as u64 != meta.size_bytes || sha256_hex(&body) != meta.sha256 {
+        return Err(StorageError::Corrupt(format!(
+            "capture {}: body does not match its sha256",
+            meta.id
+        )));
+    }
+    Ok(Capture { meta, body })
+}
+
+/// A job row as stored.
+pub(crate) struct JobRow {
+    pub id: String,
+    pub status: String,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub rescues: i64,
+    pub created_at_us: i64,
+    pub started_at_us: Option<i64>,
+    pub finished_at_us: Option<i64>,
+    pub run_at_us: i64,
+    pub lease_owner: Option<String>,
+    pub lease_token: Option<String>,
+    pub lease_expires_at_us: Option<i64>,
+    pub request: String,
+    pub result: Option<String>,
+    pub last_error: Option<String>,
+    pub cancel_requested: bool,
+    pub idempotency_key: Option<String>,
+    pub callback_url: Option<String>,
+    pub callback_status: String,
+    pub callback_attempts: i64,
+    pub callback_last_error: Option<String>,
+    pub callback_next_at_us: Option<i64>,
+}
+
+impl JobRow {
+    pub(crate) fn into_record(self) -> Result<JobRecord> {
+        let opt_time = |v: Option<i64>| v.map(from_us).transpose();
+        let status = self
+            .status
+            .parse::<JobStatus>()
+            .map_err(|e| StorageError::Corrupt(e.to_string()))?;
+        let callback_status = self
+            .callback_status
+            .parse::<CallbackStatus>()
+            .map_err(|e| StorageError::Corrupt(e.to_string()))?;
+        Ok(JobRecord {
+            status,
+            attempts: to_u32("attempts", self.attempts)?,
+            max_attempts: to_u32("max_attempts", self.max_attempts)?,
+            rescues: to_u32("rescues", self.rescues)?,
+            created_at: from_us(self.created_at_us)?,
+            started_at: opt_time(self.started_at_us)?,
+            finished_at: opt_time(self.finished_at_us)?,
+            run_at: from_us(self.run_at_us)?,
+            lease_owner: self.lease_owner,
+            lease_token: self.lease_token,
+            lease_expires_at: opt_time(self.lease_expires_at_us)?,
+            request: parse_json("request", &self.request)?,
+            result: self
+                .result
+                .as_deref()
+                .map(|r| parse_json("result", r))
+                .transpose()?,
+            last_error: self
+                .last_error
+                .as_deref()
+                .map(|r| parse_json("last_error", r))
+                .transpose()?,
+            cancel_requested: self.cancel_requested,
+            idempotency_key: self.idempotency_key,
+            callback: CallbackState {
+                url: self.callback_url,
+                status: callback_status,
+                attempts: to_u32("callback_attempts", self.callback_attempts)?,
+                last_error: self.callback_last_error,
+                next_at: opt_time(self.callback_next_at_us)?,
+            },
+            id: self.id,
+        })
+    }
+}
+
+/// The state of an idempotency key row, as read inside the reserving transaction.
+pub(crate) struct KeyRow {
+    pub request_sha256: String,
+    pub state: String,
+    pub job_id: Option<String>,
+    pub updated_at_us: i64,
+}
+
+/// What reserving an idempotency key decided.
+pub(crate) enum KeyDecision {
+    /// Return the job the key was first used for.
+    Replay,
+    Mismatch,
+    InFlight,
+    /// Take the key over (abandoned reservation, or its job was pruned).
+    TakeOver,
+}
+
+/// The idempotency rules, given the key's row. `job_exists` tells whether a
+/// `done` key's job is still stored.
+pub(crate) fn decide_key(
+    row: &KeyRow,
+    request_sha256: &str,
+    now_us: i64,
+    job_exists: bool,
+) -> KeyDecision {
+    if !row.request_sha256.eq_ignore_ascii_case(request_sha256) {
+        return KeyDecision::Mismatch;
+    }
+    match (row.state.as_str(), &row.job_id) {
+        ("done", Some(_)) if job_exists => KeyDecision::Replay,
+        ("done", _) => KeyDecision::TakeOver,
+        _ if now_us - row.updated_at_us > duration_us(IDEMPOTENCY_RESERVATION_TIMEOUT) => {
+            KeyDecision::TakeOver
+        }
+        _ => KeyDecision::InFlight,
+    }
+}
+
+/// A migrator over migrations embedded in the binary at compile time
+/// (`(version, description, sql)`), so no migration file is read at run time.
+pub(crate) fn embedded_migrator(
+    migrations: &[(i64, &'static str, &'static str)],
+) -> sqlx::migrate::Migrator {
+    use sqlx::migrate::{Migration, MigrationType, Migrator};
+    use sqlx::SqlSafeStr;
+    Migrator::with_migrations(
+        migrations
+            .iter()
+            .map(|&(version, description, sql)| {
+                Migration::new(
+                    version,
+                    description.into(),
+                    MigrationType::Simple,
+                    sql.into_sql_str(),
+                    false,
+                )
+            })
+            .collect(),
+    )
+}
+
+/// `complete` records only these final states (a failure goes through `fail_attempt`).
+pub(crate) fn check_final_status(status: JobStatus) -> Result<()> {
+    match status {
+        JobStatus::Succeeded | JobStatus::Cancelled => Ok(()),
+        other => Err(StorageError::InvalidArgument(format!(
+            "complete records succeeded or cancelled, not {other}"
+        ))),
+    }
+}
+
+/// The callback columns an outcome writes: (status, last error, next attempt).
+pub(crate) fn callback_update(
+    outcome: CallbackOutcome,
+) -> (CallbackStatus, Option<String>, Option<i64>) {
+    match outcome {
+        CallbackOutcome::Delivered => (CallbackStatus::Delivered, None, None),
+        CallbackOutcome::Retry { error, next_at } => {
+            (CallbackStatus::Pending, Some(error), Some(to_us(next_at)))
+        }
+        CallbackOutcome::Failed { error } => (CallbackStatus::Failed, Some(error), None),
+    }
+}
+
+/// The idempotency retention actually applied.
+pub(crate) fn idempotency_retention(asked: Duration) -> Duration {
+    asked.max(MIN_IDEMPOTENCY_RETENTION)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cursor_round_trip_and_rejects_garbage() {
+        let id = new_id("job_");
+        let c = Cursor::encode(1_700_000_000_123_456, &id);
+        assert_eq!(
+            Cursor::decode(&c, "job_").unwrap(),
+            Cursor {
+                created_us: 1_700_000_000_123_456,
+                id: id.clone()
+            }
+        );
+        assert!(matches!(
+            Cursor::decode(&c, "cap_"),
+            Err(StorageError::InvalidCursor)
+        ));
+        for bad in [
+            "",
+            "zz",
+            "00",
+            &hex::encode("12:job_x"),
+            &hex::encode(format!("x:{id}")),
+        ] {
+            assert!(
+                matches!(
+                    Cursor::decode(bad, "job_"),
+                    Err(StorageError::InvalidCursor)
+                ),
+                "{bad}"
+            );
+        }
+    }
+
+    #[test]
+    fn ids_are_prefixed_random_hex() {
+        let a = new_id("cap_");
+        let b = new_id("cap_");
+        assert_ne!(a, b);
+        assert_eq!(a.len(), 4 + 32);
+        assert!(a[4..].bytes().all(|c| c.is_ascii_hexdigit()));
+    }
+
+    #[test]
+    fn time_round_trips_at_microsecond_precision() {
+        let t = OffsetDateTime::from_unix_timestamp_nanos(1_767_225_600_123_456_789).unwrap();
+        let back = from_us(to_us(t)).unwrap();
+        assert_eq!(to_us(back), to_us(t));
+        assert_eq!(back.nanosecond(), 123_456_000);
+    }
+
+    #[test]
+    fn capture_ids_are_read_from_positions() {
+        let req = serde_json::json!({"positions": [
+            {"label": "a", "capture_id": "cap_2"}, {"label": "b", "scan": {}}, {"label": "c", "capture_id": "cap_1"},
+            {"label": "d", "capture_id": "cap_2"}
+        ]});
+        assert_eq!(
+            referenced_capture_ids(&req),
+            vec!["cap_1".to_string(), "cap_2".to_string()]
+        );
+        assert!(referenced_capture_ids(&serde_json::json!({})).is_empty());
+    }
+
+    #[test]
+    fn idempotency_decisions() {
+        let row = |state: &str, job: Option<&str>, at: i64| KeyRow {
+            request_sha256: "ab".repeat(32),
+            state: state.into(),
+            job_id: job.map(Into::into),
+            updated_at_us: at,
+        };
+        let h = "ab".repeat(32);
+        assert!(matches!(
+            decide_key(&row("done", Some("job_1"), 0), &h, 10, true),
+            KeyDecision::Replay
+        ));
+        assert!(matches!(
+            decide_key(&row("done", Some("job_1"), 0), &"cd".repeat(32), 10, true),
+            KeyDecision::Mismatch
+        ));
+        assert!(matches!(
+            decide_key(&row("done", Some("job_1"), 0), &h, 10, false),
+            KeyDecision::TakeOver
+        ));
+        assert!(matches!(
+            decide_key(&row("processing", None, 0), &h, 10, false),
+            KeyDecision::InFlight
+        ));
+        let late = duration_us(IDEMPOTENCY_RESERVATION_TIMEOUT) + 1;
+        assert!(matches!(
+            decide_key(&row("processing", None, 0), &h, late, false),
+            KeyDecision::TakeOver
+        ));
+    }
+}

@@ -1,0 +1,282 @@
+//! SQL shared by both backends, and the decoding of their rows.
+//!
+//! `$n` parameters work on SQLite as on PostgreSQL, `TRUE`/`FALSE` and
+//! `RETURNING` too, so every statement here runs unchanged on both. In an
+//! `UPDATE`, every `SET` expression sees the row as it was before the update
+//! on both databases; several statements below rely on that.
+
+use super::{CaptureRow, JobRow, KeyRow};
+use sqlx::{ColumnIndex, Decode, Row, Type};
+
+macro_rules! job_columns {
+    () => {
+        "id, status, attempts, max_attempts, rescues, created_at_us, started_at_us, finished_at_us, run_at_us, \
+         lease_owner, lease_token, lease_expires_at_us, request, result, last_error, cancel_requested, \
+         idempotency_key, callback_url, callback_status, callback_attempts, callback_last_error, callback_next_at_us"
+    };
+}
+pub(crate) use job_columns;
+
+macro_rules! capture_columns {
+    () => {
+        "id, created_at_us, layers, samples, sha256, size_bytes"
+    };
+}
+
+/// Eligible for a claim at `$1`: queued and due, or running with an expired lease.
+macro_rules! claimable {
+    () => {
+        "((status = 'queued' AND run_at_us <= $1) OR (status = 'running' AND lease_expires_at_us < $1))"
+    };
+}
+pub(crate) use claimable;
+
+/// The `SET` list of a claim: `$2` now, `$3` owner, `$4` token, `$5` lease expiry.
+macro_rules! claim_set {
+    () => {
+        "status = 'running', \
+         attempts = CASE WHEN attempts < max_attempts THEN attempts + 1 ELSE attempts END, \
+         rescues = rescues + CASE WHEN status = 'running' THEN 1 ELSE 0 END, \
+         started_at_us = COALESCE(started_at_us, $2), \
+         lease_owner = $3, lease_token = $4, lease_expires_at_us = $5"
+    };
+}
+pub(crate) use claim_set;
+
+pub(crate) const PING: &str = "SELECT 1";
+
+pub(crate) const INSERT_CAPTURE: &str =
+    "INSERT INTO captures (id, created_at_us, layers, samples, sha256, size_bytes, body) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7)";
+pub(crate) const GET_CAPTURE: &str = concat!(
+    "SELECT ",
+    capture_columns!(),
+    ", body FROM captures WHERE id = $1"
+);
+pub(crate) const GET_CAPTURE_META: &str = concat!(
+    "SELECT ",
+    capture_columns!(),
+    " FROM captures WHERE id = $1"
+);
+/// `$1` cursor time or NULL, `$2` cursor id, `$3` limit.
+pub(crate) const LIST_CAPTURES: &str = concat!(
+    "SELECT ",
+    capture_columns!(),
+    " FROM captures WHERE ($1 IS NULL OR created_at_us < $1 OR (created_at_us = $1 AND id < $2)) \
+     ORDER BY created_at_us DESC, id DESC LIMIT $3"
+);
+pub(crate) const CAPTURE_EXISTS: &str = "SELECT COUNT(*) FROM captures WHERE id = $1";
+pub(crate) const CAPTURE_REFERENCES: &str =
+    "SELECT COUNT(*) FROM job_captures jc JOIN jobs j ON j.id = jc.job_id \
+     WHERE jc.capture_id = $1 AND j.status IN ('queued', 'running')";
+pub(crate) const DELETE_CAPTURE: &str = "DELETE FROM captures WHERE id = $1";
+
+pub(crate) const ACTIVE_JOBS: &str =
+    "SELECT COUNT(*) FROM jobs WHERE status IN ('queued', 'running')";
+pub(crate) const QUEUE_DEPTH: &str =
+    "SELECT status, COUNT(*) AS n FROM jobs WHERE status IN ('queued', 'running') GROUP BY status";
+/// `$1` id, `$2` max attempts, `$3` now, `$4` request, `$5` idempotency key,
+/// `$6` callback url, `$7` callback status.
+pub(crate) const INSERT_JOB: &str = concat!(
+    "INSERT INTO jobs (id, status, attempts, max_attempts, rescues, created_at_us, run_at_us, request, \
+     cancel_requested, idempotency_key, callback_url, callback_status, callback_attempts) \
+     VALUES ($1, 'queued', 0, $2, 0, $3, $3, $4, FALSE, $5, $6, $7, 0) RETURNING ",
+    job_columns!()
+);
+pub(crate) const INSERT_JOB_CAPTURE: &str =
+    "INSERT INTO job_captures (job_id, capture_id) VALUES ($1, $2) ON CONFLICT DO NOTHING";
+pub(crate) const GET_JOB: &str = concat!("SELECT ", job_columns!(), " FROM jobs WHERE id = $1");
+/// `$1` status or NULL, `$2` cursor time or NULL, `$3` cursor id, `$4` limit.
+pub(crate) const LIST_JOBS: &str = concat!(
+    "SELECT ",
+    job_columns!(),
+    " FROM jobs WHERE ($1 IS NULL OR status = $1) \
+     AND ($2 IS NULL OR created_at_us < $2 OR (created_at_us = $2 AND id < $3)) \
+     ORDER BY created_at_us DESC, id DESC LIMIT $4"
+);
+
+/// `$1` key.
+pub(crate) const GET_KEY: &str =
+    "SELECT request_sha256, state, job_id, updated_at_us FROM idempotency_keys WHERE key = $1";
+/// `$1` key, `$2` body hash, `$3` reservation token, `$4` now.
+pub(crate) const INSERT_KEY: &str = "INSERT INTO idempotency_keys \
+     (key, request_sha256, state, job_id, reservation, created_at_us, updated_at_us) \
+     VALUES ($1, $2, 'processing', NULL, $3, $4, $4) ON CONFLICT (key) DO NOTHING";
+/// `$1` key, `$2` reservation token, `$3` now.
+pub(crate) const TAKE_OVER_KEY: &str =
+    "UPDATE idempotency_keys SET state = 'processing', job_id = NULL, \
+     reservation = $2, created_at_us = $3, updated_at_us = $3 WHERE key = $1";
+/// `$1` key, `$2` reservation token, `$3` job id, `$4` now.
+pub(crate) const FINISH_KEY: &str =
+    "UPDATE idempotency_keys SET state = 'done', job_id = $3, updated_at_us = $4 \
+     WHERE key = $1 AND reservation = $2 AND state = 'processing'";
+/// `$1` key, `$2` reservation token.
+pub(crate) const DROP_KEY: &str =
+    "DELETE FROM idempotency_keys WHERE key = $1 AND reservation = $2 AND state = 'processing'";
+
+/// SQLite: is anything claimable at `$1`? (Read before taking the write lock.)
+pub(crate) const ANY_CLAIMABLE: &str = concat!(
+    "SELECT COUNT(*) FROM (SELECT 1 FROM jobs WHERE ",
+    claimable!(),
+    " LIMIT 1) AS t"
+);
+/// SQLite, inside the `BEGIN IMMEDIATE` transaction of a claim: the oldest
+/// eligible job at `$1`.
+pub(crate) const PICK_CLAIMABLE: &str = concat!(
+    "SELECT id, status, attempts, max_attempts FROM jobs WHERE ",
+    claimable!(),
+    " ORDER BY created_at_us, id LIMIT 1"
+);
+/// SQLite: leases the picked job. `$1` id, `$2` now, `$3` owner, `$4` token, `$5` lease expiry.
+pub(crate) const CLAIM_BY_ID: &str = concat!(
+    "UPDATE jobs SET ",
+    claim_set!(),
+    " WHERE id = $1 RETURNING ",
+    job_columns!()
+);
+/// `$1` id, `$2` token, `$3` new expiry.
+pub(crate) const HEARTBEAT: &str =
+    "UPDATE jobs SET lease_expires_at_us = $3 WHERE id = $1 AND lease_token = $2 AND status = 'running'";
+/// `$1` id, `$2` token, `$3` final status, `$4` result, `$5` now.
+pub(crate) const COMPLETE: &str = "UPDATE jobs SET status = $3, result = $4, finished_at_us = $5, \
+     lease_token = NULL, lease_expires_at_us = NULL, \
+     callback_next_at_us = CASE WHEN callback_status = 'pending' THEN $5 ELSE NULL END \
+     WHERE id = $1 AND lease_token = $2 AND status = 'running'";
+/// `$1` id, `$2` token, `$3` error, `$4` retry time or NULL, `$5` now.
+pub(crate) const FAIL_ATTEMPT: &str = "UPDATE jobs SET \
+     status = CASE WHEN $4 IS NOT NULL AND attempts < max_attempts AND NOT cancel_requested \
+         THEN 'queued' ELSE 'failed' END, \
+     run_at_us = CASE WHEN $4 IS NOT NULL AND attempts < max_attempts AND NOT cancel_requested \
+         THEN $4 ELSE run_at_us END, \
+     finished_at_us = CASE WHEN $4 IS NOT NULL AND attempts < max_attempts AND NOT cancel_requested \
+         THEN NULL ELSE $5 END, \
+     callback_next_at_us = CASE WHEN $4 IS NOT NULL AND attempts < max_attempts AND NOT cancel_requested \
+         THEN NULL WHEN callback_status = 'pending' THEN $5 ELSE NULL END, \
+     last_error = $3, lease_token = NULL, lease_expires_at_us = NULL \
+     WHERE id = $1 AND lease_token = $2 AND status = 'running' RETURNING status";
+/// `$1` id, `$2` token, `$3` now.
+pub(crate) const RELEASE: &str = "UPDATE jobs SET status = 'queued', \
+     attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END, run_at_us = $3, \
+     lease_owner = NULL, lease_token = NULL, lease_expires_at_us = NULL \
+     WHERE id = $1 AND lease_token = $2 AND status = 'running'";
+/// `$1` id, `$2` now.
+pub(crate) const REQUEST_CANCEL: &str = concat!(
+    "UPDATE jobs SET \
+     status = CASE WHEN status = 'queued' THEN 'cancelled' ELSE status END, \
+     finished_at_us = CASE WHEN status = 'queued' THEN $2 ELSE finished_at_us END, \
+     callback_next_at_us = CASE WHEN status = 'queued' AND callback_status = 'pending' \
+         THEN $2 ELSE callback_next_at_us END, \
+     cancel_requested = CASE WHEN status IN ('queued', 'running') THEN TRUE ELSE cancel_requested END \
+     WHERE id = $1 RETURNING ",
+    job_columns!()
+);
+
+/// `$1` now, `$2` limit.
+pub(crate) const DUE_CALLBACKS: &str = "SELECT id FROM jobs WHERE callback_status = 'pending' \
+     AND callback_next_at_us <= $1 ORDER BY callback_next_at_us, id LIMIT $2";
+/// `$1` id, `$2` held until, `$3` now.
+pub(crate) const HOLD_CALLBACK: &str = concat!(
+    "UPDATE jobs SET callback_next_at_us = $2 WHERE id = $1 AND callback_status = 'pending' \
+     AND callback_next_at_us <= $3 RETURNING ",
+    job_columns!()
+);
+/// `$1` id, `$2` new callback status, `$3` error or NULL, `$4` next attempt or NULL.
+pub(crate) const RECORD_CALLBACK: &str = "UPDATE jobs SET callback_status = $2, \
+     callback_attempts = callback_attempts + 1, callback_last_error = $3, callback_next_at_us = $4 \
+     WHERE id = $1 AND callback_status = 'pending'";
+
+/// Finished, old (`$1` cut-off) and with no callback left to deliver.
+macro_rules! prunable_jobs {
+    () => {
+        "status IN ('succeeded', 'failed', 'cancelled') AND finished_at_us < $1 AND callback_status <> 'pending'"
+    };
+}
+pub(crate) const PRUNE_JOB_CAPTURES: &str = concat!(
+    "DELETE FROM job_captures WHERE job_id IN (SELECT id FROM jobs WHERE ",
+    prunable_jobs!(),
+    ")"
+);
+pub(crate) const PRUNE_JOBS: &str = concat!("DELETE FROM jobs WHERE ", prunable_jobs!());
+pub(crate) const PRUNE_CAPTURES: &str =
+    "DELETE FROM captures WHERE created_at_us < $1 AND NOT EXISTS \
+     (SELECT 1 FROM job_captures jc JOIN jobs j ON j.id = jc.job_id \
+      WHERE jc.capture_id = captures.id AND j.status IN ('queued', 'running'))";
+pub(crate) const PRUNE_KEYS: &str = "DELETE FROM idempotency_keys WHERE created_at_us < $1";
+
+// ---------------------------------------------------------------------------
+// Row decoding, generic over the backend's row type.
+
+fn get<'r, R, T>(row: &'r R, col: &str) -> Result<T, sqlx::Error>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    T: Decode<'r, R::Database> + Type<R::Database>,
+{
+    row.try_get(col)
+}
+
+pub(crate) fn capture_row<R>(row: &R) -> Result<CaptureRow, sqlx::Error>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+{
+    Ok(CaptureRow {
+        id: get(row, "id")?,
+        created_at_us: get(row, "created_at_us")?,
+        layers: get(row, "layers")?,
+        samples: get(row, "samples")?,
+        sha256: get(row, "sha256")?,
+        size_bytes: get(row, "size_bytes")?,
+    })
+}
+
+pub(crate) fn job_row<R>(row: &R) -> Result<JobRow, sqlx::Error>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    bool: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+{
+    Ok(JobRow {
+        id: get(row, "id")?,
+        status: get(row, "status")?,
+        attempts: get(row, "attempts")?,
+        max_attempts: get(row, "max_attempts")?,
+        rescues: get(row, "rescues")?,
+        created_at_us: get(row, "created_at_us")?,
+        started_at_us: get(row, "started_at_us")?,
+        finished_at_us: get(row, "finished_at_us")?,
+        run_at_us: get(row, "run_at_us")?,
+        lease_owner: get(row, "lease_owner")?,
+        lease_token: get(row, "lease_token")?,
+        lease_expires_at_us: get(row, "lease_expires_at_us")?,
+        request: get(row, "request")?,
+        result: get(row, "result")?,
+        last_error: get(row, "last_error")?,
+        cancel_requested: get(row, "cancel_requested")?,
+        idempotency_key: get(row, "idempotency_key")?,
+        callback_url: get(row, "callback_url")?,
+        callback_status: get(row, "callback_status")?,
+        callback_attempts: get(row, "callback_attempts")?,
+        callback_last_error: get(row, "callback_last_error")?,
+        callback_next_at_us: get(row, "callback_next_at_us")?,
+    })
+}
+
+pub(crate) fn key_row<R>(row: &R) -> Result<KeyRow, sqlx::Error>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+{
+    Ok(KeyRow {
+        request_sha256: get(row, "request_sha256")?,
+        state: get(row, "state")?,
+        job_id: get(row, "job_id")?,
+        updated_at_us: get(row, "updated_at_us")?,
+    })
+}

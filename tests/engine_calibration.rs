@@ -1,0 +1,108 @@
+//! Is the confidence calibrated? Across many simulated scenes, the fraction
+//! of centres within the tolerance must match the mean confidence, bin by
+//! bin. Tolerances near the uncertainty make the bins informative.
+
+use portloc::engine::sim::{PaperPosition, Scene};
+use portloc::engine::{self, LocateConfig, Reference};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+
+#[test]
+fn confidence_matches_the_hit_rate() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2026);
+    let tolerances = [0.1, 0.15, 0.2, 0.3, 0.45];
+    let mut pairs: Vec<(f64, bool)> = Vec::new();
+    let mut located = 0;
+    let mut nse = [0.0f64; 3];
+    let n_scenes = 120;
+    for k in 0..n_scenes {
+        let pos = [
+            PaperPosition::Front,
+            PaperPosition::YMinus50,
+            PaperPosition::YPlus50,
+        ][k % 3];
+        let mut s = Scene::paper(pos);
+        s.yaw_error_deg = rng.gen_range(-3.0..3.0);
+        let r = rng.gen_range(15.0..25.0);
+        s.port.as_mut().unwrap().radius_mm = r;
+        s.rotations_per_layer = [1, 3, 5][rng.gen_range(0..3)];
+        if rng.gen_bool(0.3) {
+            s.behind_mm = None;
+        }
+        s.sensor.y_mm = s.wall_y_mm + rng.gen_range(250.0..450.0);
+        // the unknown tilt is drawn from the prior the request declares
+        s.tilt_x_deg = Normal::new(0.0, s.sensor.tilt_sigma_deg)
+            .unwrap()
+            .sample(&mut rng);
+        let scan = s.render(10_000 + k as u64);
+        let truth = s.truth().unwrap();
+        for &tol in &tolerances {
+            let cfg = LocateConfig {
+                window_deg: Some((152.0, 208.0)),
+                radius_mm: Some(20.0),
+                reference: Some(Reference {
+                    window_deg: (170.0, 190.0),
+                    ideal_deg: 180.0,
+                }),
+                tolerance_mm: tol,
+                ..Default::default()
+            };
+            let cfg = LocateConfig {
+                radius_mm: Some(r.round()),
+                ..cfg
+            };
+            match engine::locate(&scan, &cfg) {
+                Ok(l) => {
+                    let e = (0..3)
+                        .map(|i| (l.center_mm[i] - truth.center_mm[i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    pairs.push((l.confidence, e <= tol));
+                    if tol == tolerances[0] {
+                        located += 1;
+                        // normalised squared errors along world x (lateral here), y (depth) and z
+                        for (i, acc) in nse.iter_mut().enumerate() {
+                            *acc += (l.center_mm[i] - truth.center_mm[i]).powi(2)
+                                / l.covariance[(i, i)];
+                        }
+                    }
+                }
+                Err(e) => panic!("scene {k}: {e}"),
+            }
+        }
+    }
+    let bins = [0.0, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0001];
+    println!("confidence bin   n   mean conf   hit rate");
+    let mut worst: f64 = 0.0;
+    for w in bins.windows(2) {
+        let inb: Vec<&(f64, bool)> = pairs.iter().filter(|p| p.0 >= w[0] && p.0 < w[1]).collect();
+        if inb.is_empty() {
+            continue;
+        }
+        let mc = inb.iter().map(|p| p.0).sum::<f64>() / inb.len() as f64;
+        let hr = inb.iter().filter(|p| p.1).count() as f64 / inb.len() as f64;
+        println!(
+            "[{:.2}, {:.2})  {:4}   {mc:.3}       {hr:.3}",
+            w[0],
+            w[1].min(1.0),
+            inb.len(),
+        );
+        if inb.len() >= 40 {
+            worst = worst.max((mc - hr).abs());
+        }
+    }
+    let mc = pairs.iter().map(|p| p.0).sum::<f64>() / pairs.len() as f64;
+    let hr = pairs.iter().filter(|p| p.1).count() as f64 / pairs.len() as f64;
+    println!("all: n={} located={located}/{n_scenes} mean confidence {mc:.3}, hit rate {hr:.3}, worst bin gap {worst:.3}", pairs.len());
+    let nse: Vec<f64> = nse.iter().map(|v| v / located as f64).collect();
+    println!(
+        "mean normalised squared error (1 when honest): x {:.2}, y {:.2}, z {:.2}",
+        nse[0], nse[1], nse[2]
+    );
+    assert_eq!(located, n_scenes);
+    assert!(
+        (mc - hr).abs() <= 0.05,
+        "mean confidence {mc} vs hit rate {hr}"
+    );
+    assert!(worst <= 0.12, "a bin is off by {worst}");
+}
