@@ -1,1 +1,41 @@
-fn main() {}
+//! Engine benchmarks on the paper capture (145 rotations × ~360 samples,
+//! ~1.1 MB of JSON): both methods alone, the serde floor, and parse + locate.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use portloc::api::{self, dto::LocateRequest};
+use portloc::engine::{self, Method};
+use std::hint::black_box;
+
+fn paper_capture() -> Vec<u8> {
+    std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/paper-front-s0.json"
+    ))
+    .unwrap()
+}
+
+fn bench(c: &mut Criterion) {
+    let body = paper_capture();
+    let req: LocateRequest = api::decode_json(&body).unwrap();
+    let scan: engine::Scan = req.scan.clone().unwrap().into();
+    let mut cfg = api::engine_config(&req.options(), Default::default());
+    let mut g = c.benchmark_group("paper_capture");
+    g.sample_size(60);
+    g.bench_function("engine_fit", |b| {
+        b.iter(|| engine::locate(black_box(&scan), &cfg).unwrap())
+    });
+    cfg.method = Method::Paper;
+    g.bench_function("engine_paper", |b| {
+        b.iter(|| engine::locate(black_box(&scan), &cfg).unwrap())
+    });
+    g.bench_function("floor_serde_parse", |b| {
+        b.iter(|| serde_json::from_slice::<LocateRequest>(black_box(&body)).unwrap())
+    });
+    g.bench_function("parse_and_locate_fit", |b| {
+        b.iter(|| api::locate_inline(black_box(&body), Default::default()).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -16,6 +16,36 @@ pub struct Config {
     /// CORS: allowed origins; empty means CORS is off.
     pub cors_origins: Vec<String>,
     pub json_logs: bool,
+    pub jobs: Jobs,
+    /// Hosts (or host:port) a job's callback_url may name. Empty: none.
+    pub callback_allow_hosts: Vec<String>,
+    pub callback_timeout: Duration,
+}
+
+#[derive(Debug, Clone)]
+pub struct Jobs {
+    pub concurrency: usize,
+    pub lease: Duration,
+    pub heartbeat: Duration,
+    pub poll: Duration,
+    pub max_attempts: u32,
+    pub grace_period: Duration,
+    /// Queued plus running jobs; past it, 429.
+    pub max_queue: u64,
+}
+
+impl Default for Jobs {
+    fn default() -> Self {
+        Jobs {
+            concurrency: 2,
+            lease: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(10),
+            poll: Duration::from_millis(500),
+            max_attempts: 3,
+            grace_period: Duration::from_secs(20),
+            max_queue: 1000,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -59,6 +89,9 @@ impl Default for Config {
             limits: Limits::default(),
             cors_origins: Vec::new(),
             json_logs: false,
+            jobs: Jobs::default(),
+            callback_allow_hosts: Vec::new(),
+            callback_timeout: Duration::from_secs(5),
         }
     }
 }

@@ -10,6 +10,7 @@ use utoipa::ToSchema;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
     InvalidJson,
+    InvalidCapture,
     UnsupportedMediaType,
     ValidationFailed,
     PortNotFound,
@@ -29,8 +30,9 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 17] = [
+    pub const ALL: [Kind; 18] = [
         Kind::InvalidJson,
+        Kind::InvalidCapture,
         Kind::UnsupportedMediaType,
         Kind::ValidationFailed,
         Kind::PortNotFound,
@@ -52,6 +54,7 @@ impl Kind {
     pub fn slug(self) -> &'static str {
         match self {
             Kind::InvalidJson => "invalid-json",
+            Kind::InvalidCapture => "invalid-capture",
             Kind::UnsupportedMediaType => "unsupported-media-type",
             Kind::ValidationFailed => "validation-failed",
             Kind::PortNotFound => "port-not-found",
@@ -77,7 +80,7 @@ impl Kind {
 
     pub fn status(self) -> u16 {
         match self {
-            Kind::InvalidJson => 400,
+            Kind::InvalidJson | Kind::InvalidCapture => 400,
             Kind::UnsupportedMediaType => 415,
             Kind::ValidationFailed
             | Kind::PortNotFound
@@ -99,6 +102,7 @@ impl Kind {
     pub fn title(self) -> &'static str {
         match self {
             Kind::InvalidJson => "The body is not valid JSON for this request",
+            Kind::InvalidCapture => "The capture text could not be parsed",
             Kind::UnsupportedMediaType => "Unsupported content type",
             Kind::ValidationFailed => "The request is well-formed but a value is invalid",
             Kind::PortNotFound => "No port found",
@@ -121,6 +125,7 @@ impl Kind {
     pub fn describe(self) -> &'static str {
         match self {
             Kind::InvalidJson => "The body could not be decoded: bad syntax, a wrong type, a missing or an unknown field. `pointer` names the field.",
+            Kind::InvalidCapture => "A CSV, ultra_simple or rosbridge body has a malformed line: `line` and `column` name it.",
             Kind::UnsupportedMediaType => "Send application/json (or text/csv where a route says so).",
             Kind::ValidationFailed => "A value is out of range or inconsistent (NaN, lengths that differ, an angle outside [0, 360], a negative distance). `pointer` names it.",
             Kind::PortNotFound => "The scan holds no port, or none wholly inside the scanned heights and window. The arm must not move. `reason` says why.",
@@ -166,6 +171,11 @@ pub struct Problem {
     /// For port-not-found: a machine-readable reason.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// For capture text: the 1-based line and the column of the error.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub line: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub column: Option<String>,
     /// The request id, when known.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub instance: Option<String>,
@@ -184,6 +194,8 @@ impl Problem {
             pointer: None,
             errors: Vec::new(),
             reason: None,
+            line: None,
+            column: None,
             instance: None,
             retry_after_s: None,
         }

@@ -2,6 +2,7 @@
 //! adapter, the CLI and the job workers. No axum here.
 
 pub mod dto;
+pub mod jobs;
 
 use crate::engine::{self, LocateConfig, LocateError, Method, NotFound, Reference, ScanLimits};
 use crate::problem::{pointer, Kind, Problem};

@@ -99,12 +99,37 @@ async fn run(state: AppState, headers: HeaderMap, body: Body) -> Result<LocateRe
     })
     .await
     .map_err(|e| Problem::new(Kind::Internal, format!("the locate task failed: {e}")))??;
-    match resp {
-        Some(r) => Ok(r),
-        None => Err(Problem::at(
+    if let Some(r) = resp {
+        return Ok(r);
+    }
+    // A stored capture.
+    let id = req.capture_id.clone().unwrap_or_default();
+    let capture = state
+        .storage
+        .get_capture(&id)
+        .await
+        .map_err(|e| crate::api::jobs::storage_problem(&e))?;
+    let Some(capture) = capture else {
+        return Err(Problem::at(
             Kind::NotFound,
             "/capture_id",
-            format!("no capture {:?}", req.capture_id.unwrap_or_default()),
-        )),
-    }
+            format!("no capture {id:?}"),
+        ));
+    };
+    let permit = state
+        .locate_permits
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1))?;
+    let opts = req.options();
+    let mut r = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        let scan: ScanDto = api::decode_json(&capture.body)?;
+        let scan: crate::engine::Scan = scan.into();
+        api::locate(&scan, &opts, limits)
+    })
+    .await
+    .map_err(|e| Problem::new(Kind::Internal, format!("the locate task failed: {e}")))??;
+    r.diagnostics.capture_id = Some(id);
+    Ok(r)
 }

@@ -4,9 +4,12 @@
 mod locate;
 pub mod openapi;
 mod problem_response;
+mod store;
 
 use crate::config::Config;
+use crate::jobs::{JobRunner, JobRunnerConfig, JobStats, JobWaker};
 use crate::problem::{Kind, Problem};
+use crate::storage::Storage;
 use axum::extract::{Path, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
@@ -17,6 +20,7 @@ use std::future::Future;
 use std::sync::Arc;
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
 use tower_http::compression::CompressionLayer;
 use tower_http::decompression::RequestDecompressionLayer;
 use tower_http::request_id::{
@@ -32,6 +36,9 @@ pub use problem_response::ProblemResponse;
 pub struct AppState {
     pub config: Arc<Config>,
     pub locate_permits: Arc<Semaphore>,
+    pub storage: Arc<dyn Storage>,
+    pub job_waker: JobWaker,
+    pub job_stats: Arc<JobStats>,
 }
 
 #[derive(Clone, Default)]
@@ -50,25 +57,80 @@ impl MakeRequestId for MakeId {
 pub struct Application {
     listener: TcpListener,
     router: Router,
+    runner: JobRunner,
+    stop_jobs: CancellationToken,
+    storage: Arc<dyn Storage>,
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error("cannot listen: {0}")]
+    Listen(#[from] std::io::Error),
+    #[error("storage: {0}")]
+    Storage(#[from] crate::storage::StorageError),
+    #[error("jobs: {0}")]
+    Jobs(#[from] crate::jobs::RunnerError),
+}
+
+/// Opens the configured storage: PostgreSQL when a URL is given, else SQLite in the data dir.
+pub async fn open_storage(
+    config: &Config,
+) -> Result<Arc<dyn Storage>, crate::storage::StorageError> {
+    Ok(match &config.database_url {
+        Some(url) => Arc::new(crate::storage::PgStorage::connect(url).await?),
+        None => Arc::new(crate::storage::SqliteStorage::open(&config.data_dir).await?),
+    })
 }
 
 impl Application {
-    /// Binds `config.addr` (port 0 picks a free port) and builds the router.
-    pub async fn build(config: Config) -> std::io::Result<Application> {
+    /// Binds `config.addr` (port 0 picks a free port), opens storage and starts the workers.
+    pub async fn build(config: Config) -> Result<Application, StartError> {
+        let storage = open_storage(&config).await?;
         let listener = TcpListener::bind(config.addr).await?;
-        Ok(Application::with_listener(config, listener))
+        Application::with_parts(config, listener, storage)
     }
 
-    /// Builds around a listener the caller bound (tests, socket activation).
-    pub fn with_listener(config: Config, listener: TcpListener) -> Application {
+    /// Builds around a listener and storage the caller made (tests).
+    pub fn with_parts(
+        config: Config,
+        listener: TcpListener,
+        storage: Arc<dyn Storage>,
+    ) -> Result<Application, StartError> {
+        let stop_jobs = CancellationToken::new();
+        let j = &config.jobs;
+        let runner_cfg = JobRunnerConfig {
+            concurrency: j.concurrency.max(1),
+            lease: j.lease,
+            heartbeat_interval: j.heartbeat,
+            poll_interval: j.poll,
+            max_attempts: j.max_attempts,
+            grace_period: j.grace_period,
+            callback: crate::jobs::CallbackConfig {
+                timeout: config.callback_timeout,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let locator = Arc::new(crate::api::jobs::ApiLocator {
+            storage: storage.clone(),
+            limits: config.limits.scan_limits(),
+        });
+        let runner = JobRunner::spawn(storage.clone(), locator, runner_cfg, stop_jobs.clone())?;
         let state = AppState {
             locate_permits: Arc::new(Semaphore::new(config.limits.max_concurrent_locates.max(1))),
             config: Arc::new(config),
+            storage: storage.clone(),
+            job_waker: runner.waker(),
+            job_stats: runner.stats(),
         };
-        Application {
+        Ok(Application {
             listener,
             router: router(state),
-        }
+            runner,
+            stop_jobs,
+            storage,
+        })
     }
 
     pub fn local_addr(&self) -> std::net::SocketAddr {
@@ -77,14 +139,24 @@ impl Application {
             .expect("a bound listener has an address")
     }
 
-    /// Serves until `shutdown` resolves, then drains requests in flight.
+    /// Serves until `shutdown` resolves: stops taking requests, drains those
+    /// in flight, stops claiming jobs, lets running positions finish within
+    /// the grace period and hands the rest back to the queue.
     pub async fn run_until(
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
-        axum::serve(self.listener, self.router)
-            .with_graceful_shutdown(shutdown)
-            .await
+        let stop = self.stop_jobs.clone();
+        let served = axum::serve(self.listener, self.router)
+            .with_graceful_shutdown(async move {
+                shutdown.await;
+                stop.cancel();
+            })
+            .await;
+        self.stop_jobs.cancel();
+        self.runner.join().await;
+        self.storage.close().await;
+        served
     }
 }
 
@@ -133,6 +205,17 @@ async fn problem_instance_mw(req: Request, next: Next) -> Response {
 pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/v1/locate", post(locate::locate))
+        .route(
+            "/v1/captures",
+            post(store::create_capture).get(store::list_captures),
+        )
+        .route(
+            "/v1/captures/{id}",
+            get(store::get_capture).delete(store::delete_capture),
+        )
+        .route("/v1/jobs", post(store::create_job).get(store::list_jobs))
+        .route("/v1/jobs/{id}", get(store::get_job))
+        .route("/v1/jobs/{id}/cancel", post(store::cancel_job))
         .route("/v1/info", get(info))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -191,9 +274,24 @@ async fn healthz() -> &'static str {
     "ok"
 }
 
-#[utoipa::path(get, path = "/readyz", tag = "ops", responses((status = 200, description = "Ready to serve", body = serde_json::Value)))]
-async fn readyz() -> Json<serde_json::Value> {
-    Json(serde_json::json!({"status": "ready", "locate": "ok"}))
+#[utoipa::path(get, path = "/readyz", tag = "ops", responses(
+    (status = 200, description = "Ready: storage and workers up", body = serde_json::Value),
+    (status = 503, description = "Not ready; locate with an inline scan may still work", body = serde_json::Value)))]
+async fn readyz(State(state): State<AppState>) -> Response {
+    let db = tokio::time::timeout(std::time::Duration::from_secs(2), state.storage.ping()).await;
+    let db_ok = matches!(db, Ok(Ok(())));
+    let body = serde_json::json!({
+        "status": if db_ok { "ready" } else { "degraded" },
+        "storage": {"backend": state.storage.backend(), "ok": db_ok},
+        "workers": {"running": state.job_stats.snapshot().running},
+        "locate": "ok",
+    });
+    let code = if db_ok {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (code, Json(body)).into_response()
 }
 
 #[derive(serde::Serialize, utoipa::ToSchema)]

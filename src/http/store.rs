@@ -1,0 +1,385 @@
+//! Captures and jobs routes.
+
+use super::locate::{read_body, require_json};
+use super::{AppState, ProblemResponse};
+use crate::api::{self, dto::*, jobs::*};
+use crate::engine;
+use crate::problem::{Kind, Problem};
+use crate::storage::{CaptureDeletion, Idempotency, JobStatus, NewCapture, NewJob};
+use axum::body::Body;
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+type Res = Result<Response, ProblemResponse>;
+
+fn sp(e: crate::storage::StorageError) -> ProblemResponse {
+    ProblemResponse(storage_problem(&e))
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct CaptureCreated {
+    pub id: String,
+    pub created_at: String,
+    pub layers: u64,
+    pub samples: u64,
+    pub sha256: String,
+    pub size_bytes: u64,
+}
+
+fn rfc3339(t: time::OffsetDateTime) -> String {
+    t.format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default()
+}
+
+impl From<crate::storage::CaptureMeta> for CaptureCreated {
+    fn from(m: crate::storage::CaptureMeta) -> Self {
+        CaptureCreated {
+            id: m.id,
+            created_at: rfc3339(m.created_at),
+            layers: m.layers,
+            samples: m.samples,
+            sha256: m.sha256,
+            size_bytes: m.size_bytes,
+        }
+    }
+}
+
+/// Query of a CSV capture: the sensor pose.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct CsvPose {
+    pub x_mm: Option<f64>,
+    pub y_mm: Option<f64>,
+    pub yaw_deg: Option<f64>,
+    pub angle_direction: Option<AngleDirectionDto>,
+}
+
+/// Store a layered scan: JSON (the `scan` object of a locate) or CSV
+/// (`z_mm,angle_deg,distance_mm[,quality][,rotation]`, pose in the query).
+#[utoipa::path(post, path = "/v1/captures", tag = "captures", params(CsvPose),
+    request_body(content(
+        (ScanDto = "application/json"),
+        (String = "text/csv")
+    )),
+    responses(
+        (status = 201, description = "Stored", body = CaptureCreated, headers(("location" = String, description = "/v1/captures/{id}"))),
+        (status = 400, description = "Malformed JSON or CSV (line and column named)", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither JSON nor CSV", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid values", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn create_capture(
+    State(st): State<AppState>,
+    Query(pose): Query<CsvPose>,
+    headers: HeaderMap,
+    body: Body,
+) -> Res {
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let is_csv = ct.starts_with("text/csv");
+    if !is_csv {
+        require_json(&headers)?;
+    }
+    let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
+    let limits = st.config.limits.scan_limits();
+    let scan_dto: ScanDto = if is_csv {
+        let (Some(x), Some(y), Some(yaw)) = (pose.x_mm, pose.y_mm, pose.yaw_deg) else {
+            return Err(ProblemResponse(Problem::at(
+                Kind::ValidationFailed,
+                "/x_mm",
+                "a CSV capture needs x_mm, y_mm and yaw_deg in the query",
+            )));
+        };
+        let dir = pose.angle_direction.unwrap_or_default();
+        let text = std::str::from_utf8(&bytes).map_err(|_| {
+            ProblemResponse(Problem::new(Kind::InvalidCapture, "the CSV is not UTF-8"))
+        })?;
+        let rotations = crate::formats::parse_csv(text, dir.into()).map_err(|e| {
+            let mut p = Problem::new(Kind::InvalidCapture, e.to_string());
+            p.line = Some(e.line);
+            p.column = e.column.clone();
+            ProblemResponse(p)
+        })?;
+        let scan = engine::Scan {
+            sensor: engine::SensorPose::new(x, y, yaw, dir.into()),
+            rotations,
+        };
+        ScanDto::from(&scan)
+    } else {
+        api::decode_json(&bytes)?
+    };
+    let scan: engine::Scan = scan_dto.clone().into();
+    scan.validate(&limits)
+        .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
+    let canonical = serde_json::to_vec(&scan_dto)
+        .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+    let meta = st
+        .storage
+        .put_capture(NewCapture {
+            layers: scan.rotations.len() as u64,
+            samples: scan.sample_count() as u64,
+            body: canonical,
+        })
+        .await
+        .map_err(sp)?;
+    let loc = format!("/v1/captures/{}", meta.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, loc)],
+        Json(CaptureCreated::from(meta)),
+    )
+        .into_response())
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CaptureOut {
+    #[serde(flatten)]
+    pub meta: CaptureCreated,
+    pub scan: ScanDto,
+}
+
+/// A stored capture, with its scan.
+#[utoipa::path(get, path = "/v1/captures/{id}", tag = "captures", params(("id" = String, Path, description = "Capture id")),
+    responses((status = 200, description = "The capture", body = CaptureOut),
+              (status = 404, description = "No such capture", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_capture(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    let c = st.storage.get_capture(&id).await.map_err(sp)?;
+    let Some(c) = c else {
+        return Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no capture {id:?}"),
+        )));
+    };
+    let scan: ScanDto = api::decode_json(&c.body)?;
+    Ok(Json(CaptureOut {
+        meta: c.meta.into(),
+        scan,
+    })
+    .into_response())
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListQuery {
+    /// 1..=1000, default 50.
+    pub limit: Option<u32>,
+    /// From `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+    /// Jobs only: queued, running, succeeded, failed or cancelled.
+    pub status: Option<String>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CaptureList {
+    pub items: Vec<CaptureCreated>,
+    pub next_cursor: Option<String>,
+}
+
+fn limit_of(q: &ListQuery) -> Result<u32, ProblemResponse> {
+    match q.limit {
+        None => Ok(50),
+        Some(l) if (1..=1000).contains(&l) => Ok(l),
+        Some(_) => Err(ProblemResponse(Problem::at(
+            Kind::ValidationFailed,
+            "/limit",
+            "must be 1..=1000",
+        ))),
+    }
+}
+
+/// Captures, newest first.
+#[utoipa::path(get, path = "/v1/captures", tag = "captures", params(ListQuery),
+    responses((status = 200, description = "A page", body = CaptureList),
+              (status = 422, description = "Bad limit or cursor", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_captures(State(st): State<AppState>, Query(q): Query<ListQuery>) -> Res {
+    let limit = limit_of(&q)?;
+    let page = st
+        .storage
+        .list_captures(q.cursor.as_deref(), limit)
+        .await
+        .map_err(sp)?;
+    Ok(Json(CaptureList {
+        items: page.items.into_iter().map(Into::into).collect(),
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
+}
+
+/// Delete a capture (refused while a queued or running job refers to it).
+#[utoipa::path(delete, path = "/v1/captures/{id}", tag = "captures", params(("id" = String, Path, description = "Capture id")),
+    responses((status = 204, description = "Deleted"),
+              (status = 404, description = "No such capture", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "A queued or running job refers to it", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn delete_capture(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    match st.storage.delete_capture(&id).await.map_err(sp)? {
+        CaptureDeletion::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
+        CaptureDeletion::NotFound => Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no capture {id:?}"),
+        ))),
+        CaptureDeletion::Referenced => Err(ProblemResponse(Problem::new(
+            Kind::Conflict,
+            "a queued or running job refers to this capture",
+        ))),
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobAccepted {
+    pub id: String,
+    pub status: String,
+}
+
+/// Submit a multi-position run.
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+    params(("Idempotency-Key" = Option<String>, Header, description = "Same key and body: the original job; kept at least 24 h")),
+    request_body(content = JobRequest, content_type = "application/json"),
+    responses(
+        (status = 202, description = "Queued", body = JobAccepted, headers(("location" = String, description = "/v1/jobs/{id}"))),
+        (status = 200, description = "A replay of an earlier request with the same Idempotency-Key", body = JobAccepted),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The first request with this key is still being processed", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid values, a callback host not allowed, or a key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The job queue is full", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn create_job(State(st): State<AppState>, headers: HeaderMap, body: Body) -> Res {
+    require_json(&headers)?;
+    let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
+    let req: JobRequest = api::decode_json(&bytes)?;
+    validate_job(
+        &req,
+        st.config.limits.scan_limits(),
+        &st.config.callback_allow_hosts,
+    )?;
+    for (i, p) in req.positions.iter().enumerate() {
+        if let Some(id) = &p.capture_id {
+            if st.storage.get_capture_meta(id).await.map_err(sp)?.is_none() {
+                return Err(ProblemResponse(Problem::at(
+                    Kind::NotFound,
+                    format!("/positions/{i}/capture_id"),
+                    format!("no capture {id:?}"),
+                )));
+            }
+        }
+    }
+    let idempotency = match headers.get("idempotency-key") {
+        None => None,
+        Some(v) => {
+            let key = v
+                .to_str()
+                .ok()
+                .filter(|k| !k.is_empty() && k.len() <= 255)
+                .ok_or_else(|| {
+                    ProblemResponse(Problem::new(
+                        Kind::ValidationFailed,
+                        "Idempotency-Key must be 1..255 visible ASCII characters",
+                    ))
+                })?;
+            Some(Idempotency {
+                key: key.to_string(),
+                request_sha256: crate::storage::sha256_hex(&bytes),
+            })
+        }
+    };
+    let request = serde_json::to_value(&req)
+        .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+    let enq = st
+        .storage
+        .enqueue(NewJob {
+            request,
+            max_attempts: st.config.jobs.max_attempts,
+            max_queue: st.config.jobs.max_queue,
+            idempotency,
+        })
+        .await
+        .map_err(sp)?;
+    st.job_waker.wake();
+    let loc = format!("/v1/jobs/{}", enq.job.id);
+    let status = if enq.replayed {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    Ok((
+        status,
+        [(header::LOCATION, loc)],
+        Json(JobAccepted {
+            id: enq.job.id,
+            status: enq.job.status.as_str().to_string(),
+        }),
+    )
+        .into_response())
+}
+
+/// A job with its positions, fused centre and, given the truth, the paper's error figures.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job", body = serde_json::Value),
+              (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_job(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    match st.storage.get_job(&id).await.map_err(sp)? {
+        Some(j) => Ok(Json(crate::jobs::job_json(&j)).into_response()),
+        None => Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no job {id:?}"),
+        ))),
+    }
+}
+
+/// Jobs, newest first, optionally by status.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(ListQuery),
+    responses((status = 200, description = "A page: {items, next_cursor}", body = serde_json::Value),
+              (status = 422, description = "Bad status, limit or cursor", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_jobs(State(st): State<AppState>, Query(q): Query<ListQuery>) -> Res {
+    let limit = limit_of(&q)?;
+    let status = match q.status.as_deref() {
+        None => None,
+        Some(s) => Some(s.parse::<JobStatus>().map_err(|_| {
+            ProblemResponse(Problem::at(
+                Kind::ValidationFailed,
+                "/status",
+                "queued, running, succeeded, failed or cancelled",
+            ))
+        })?),
+    };
+    let page = st
+        .storage
+        .list_jobs(status, q.cursor.as_deref(), limit)
+        .await
+        .map_err(sp)?;
+    let items: Vec<serde_json::Value> = page.items.iter().map(crate::jobs::job_json).collect();
+    Ok(Json(serde_json::json!({"items": items, "next_cursor": page.next_cursor})).into_response())
+}
+
+/// Cancel: a queued job never runs; a running one stops at the next position.
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job after the request", body = serde_json::Value),
+              (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn cancel_job(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    match st.storage.request_cancel(&id).await.map_err(sp)? {
+        Some(j) => {
+            st.job_waker.wake();
+            Ok(Json(crate::jobs::job_json(&j)).into_response())
+        }
+        None => Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no job {id:?}"),
+        ))),
+    }
+}

@@ -1,0 +1,308 @@
+//! Captures and jobs over HTTP: the paper's three positions as one job,
+//! checked against the truth by the paper's formulas.
+
+mod common;
+use common::*;
+use serde_json::{json, Value};
+use std::time::{Duration, Instant};
+
+async fn poll_job(app: &TestApp, id: &str) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let v: Value = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let s = v["status"].as_str().unwrap_or("").to_string();
+        if ["succeeded", "failed", "cancelled"].contains(&s.as_str()) {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "job {id} did not finish: {v}");
+        tokio::task::yield_now().await;
+        tokio::time::sleep(Duration::from_millis(50)).await; // poll interval, not a wait for a result
+    }
+}
+
+fn scan_of(name: &str) -> Value {
+    let v: Value = serde_json::from_slice(&fixture(name)).unwrap();
+    v["scan"].clone()
+}
+
+#[tokio::test]
+async fn three_positions_as_one_job_with_the_papers_figures() {
+    let app = spawn_app().await;
+    // one position from a stored capture, two inline
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan_of("paper-front-s1"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let loc = r
+        .headers()
+        .get("location")
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    let created: Value = r.json().await.unwrap();
+    let cap = created["id"].as_str().unwrap().to_string();
+    assert_eq!(loc, format!("/v1/captures/{cap}"));
+    assert_eq!(created["layers"], 145);
+    assert_eq!(created["sha256"].as_str().unwrap().len(), 64);
+    let got: Value = app
+        .client
+        .get(app.url(&loc))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(got["scan"]["layers"].as_array().unwrap().len(), 145);
+    // locate the capture by id
+    let r = app
+        .client
+        .post(app.url("/v1/locate"))
+        .json(
+            &json!({"capture_id": cap, "port": {"window_deg": [152, 208], "radius_mm": 20},
+        "reference": {"window_deg": [170, 190], "ideal_deg": 180}}),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let one: Value = r.json().await.unwrap();
+    assert_eq!(one["diagnostics"]["capture_id"], cap);
+
+    let truth = json!({"x": 305.0, "y": 0.0, "z": 170.0});
+    let job = json!({
+        "positions": [
+            {"label": "front", "capture_id": cap},
+            {"label": "y-50", "scan": scan_of("paper-y-50-s1")},
+            {"label": "y+50", "scan": scan_of("paper-y+50-s1")}
+        ],
+        "port": {"window_deg": [152, 208], "radius_mm": 20.0},
+        "reference": {"window_deg": [170, 190], "ideal_deg": 180.0},
+        "tolerance_mm": 1.0,
+        "truth_mm": truth
+    });
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .json(&job)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let v = poll_job(&app, &id).await;
+    assert_eq!(v["status"], "succeeded", "{v}");
+    let pos = v["positions"].as_array().unwrap();
+    assert_eq!(pos.len(), 3);
+    // the paper's eq. (11)-(13) by hand: v_i in the port plane (x-z here)
+    let vs: Vec<f64> = pos
+        .iter()
+        .map(|p| {
+            let c = &p["result"]["center_mm"];
+            (c["x"].as_f64().unwrap() - 305.0).hypot(c["z"].as_f64().unwrap() - 170.0)
+        })
+        .collect();
+    let mae = vs.iter().sum::<f64>() / 3.0;
+    let mse = vs.iter().map(|x| x * x).sum::<f64>() / 3.0;
+    let m = &v["metrics"];
+    assert!((m["mae_mm"].as_f64().unwrap() - mae).abs() < 1e-4, "{m}");
+    assert!((m["mse_mm2"].as_f64().unwrap() - mse).abs() < 1e-4);
+    assert!((m["rmse_mm"].as_f64().unwrap() - mse.sqrt()).abs() < 1e-4);
+    assert!(m["rmse_3d_mm"].as_f64().unwrap() >= m["rmse_mm"].as_f64().unwrap() - 1e-12);
+    assert!(m["rmse_mm"].as_f64().unwrap() < 0.4, "{m}");
+    let f = &v["fused"]["center_mm"];
+    let fe = ((f["x"].as_f64().unwrap() - 305.0).powi(2)
+        + f["y"].as_f64().unwrap().powi(2)
+        + (f["z"].as_f64().unwrap() - 170.0).powi(2))
+    .sqrt();
+    assert!(fe < 0.3, "fused centre {f} is {fe} mm off");
+    println!("job: per-position v_i {vs:?}; MAE {mae:.3} MSE {mse:.4} RMSE {:.3} mm; fused error {fe:.3} mm", mse.sqrt());
+    // the capture a finished job referred to can now be deleted
+    assert_eq!(
+        app.client
+            .delete(app.url(&loc))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        204
+    );
+    assert_eq!(
+        app.client.get(app.url(&loc)).send().await.unwrap().status(),
+        404
+    );
+}
+
+#[tokio::test]
+async fn not_found_is_a_position_result_and_bad_jobs_are_refused() {
+    let app = spawn_app_with(|c| c.callback_allow_hosts = vec!["127.0.0.1".into()]).await;
+    let job = json!({"positions": [{"label": "flat", "scan": scan_of("no-port")}, {"label": "front", "scan": scan_of("paper-front-s0")}],
+                     "port": {"window_deg": [152, 208]}, "reference": {"window_deg": [170, 190]}});
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-1")
+        .json(&job)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // replay: same key, same body
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-1")
+        .json(&job)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.json::<Value>().await.unwrap()["id"], id);
+    // same key, another body
+    let mut other = job.clone();
+    other["tolerance_mm"] = json!(2.0);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-1")
+        .json(&other)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    assert_eq!(
+        r.json::<Value>().await.unwrap()["type"],
+        "/problems/idempotency-mismatch"
+    );
+    let v = poll_job(&app, &id).await;
+    assert_eq!(v["status"], "succeeded", "{v}");
+    assert_eq!(v["positions"][0]["status"], "not_found", "{v}");
+    assert!(v["positions"][0]["error"]["type"]
+        .as_str()
+        .unwrap()
+        .ends_with("/port-not-found"));
+    assert_eq!(v["positions"][1]["status"], "succeeded");
+
+    let bad = [
+        (json!({"positions": []}), 422, "/positions"),
+        (json!({"positions": [{"label": "a"}]}), 422, "/positions/0"),
+        (
+            json!({"positions": [{"label": "a", "capture_id": "cap_missing"}]}),
+            404,
+            "/positions/0/capture_id",
+        ),
+        (
+            json!({"positions": [{"label": "a", "scan": scan_of("no-port")}], "callback_url": "http://10.0.0.7/hook"}),
+            422,
+            "/callback_url",
+        ),
+        (
+            json!({"positions": [{"label": "a", "scan": scan_of("no-port")}], "callback_url": "file:///etc/passwd"}),
+            422,
+            "/callback_url",
+        ),
+        (
+            json!({"positions": [{"label": "a", "scan": scan_of("no-port")}], "tolerance": 1}),
+            400,
+            "/tolerance",
+        ),
+    ];
+    for (body, status, ptr) in bad {
+        let r = app
+            .client
+            .post(app.url("/v1/jobs"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), status, "{ptr}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["pointer"], ptr, "{v}");
+    }
+    // lists and paging
+    let v: Value = app
+        .client
+        .get(app.url("/v1/jobs?status=succeeded&limit=1"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(v["items"].as_array().unwrap().len(), 1);
+    let r = app
+        .client
+        .get(app.url("/v1/jobs?status=bogus"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let r = app
+        .client
+        .get(app.url("/v1/captures?limit=0"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+}
+
+#[tokio::test]
+async fn csv_captures_name_the_bad_line() {
+    let app = spawn_app().await;
+    let csv = "z_mm,angle_deg,distance_mm,quality\n144,179.5,305.25,47\n144,180.5,305.00,47\n146,180.0,abc,47\n";
+    let r = app
+        .client
+        .post(app.url("/v1/captures?x_mm=302&y_mm=305&yaw_deg=90"))
+        .header("content-type", "text/csv")
+        .body(csv)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["type"], "/problems/invalid-capture");
+    assert_eq!(v["line"], 4);
+    assert_eq!(v["column"], "distance_mm");
+    let good = "z_mm,angle_deg,distance_mm\n144,179.5,305.25\n144,180.5,0\n146,180.0,305.5\n";
+    let r = app
+        .client
+        .post(app.url("/v1/captures?x_mm=302&y_mm=305&yaw_deg=90"))
+        .header("content-type", "text/csv")
+        .body(good)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["layers"], 2);
+    assert_eq!(v["samples"], 3);
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .header("content-type", "text/csv")
+        .body(good)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422, "the pose is required");
+}
