@@ -9,6 +9,7 @@ pub mod engine;
 pub mod formats;
 pub mod http;
 pub mod jobs;
+pub mod plot;
 pub mod problem;
 pub mod simulate;
 pub mod storage;

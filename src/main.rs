@@ -38,6 +38,15 @@ struct ServeArgs {
     /// Log as JSON lines.
     #[arg(long, env = "PORTLOC_JSON_LOGS")]
     json_logs: bool,
+    /// Job workers in this process.
+    #[arg(long, env = "PORTLOC_JOB_CONCURRENCY", default_value_t = 2)]
+    job_concurrency: usize,
+    /// How long a claimed job is held without a heartbeat (heartbeats every third of it).
+    #[arg(long, env = "PORTLOC_JOB_LEASE_MS", default_value_t = 30_000)]
+    job_lease_ms: u64,
+    /// Hosts a job's callback_url may name (comma-separated).
+    #[arg(long, env = "PORTLOC_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
+    callback_allow_hosts: Vec<String>,
 }
 
 #[derive(Subcommand)]
@@ -105,6 +114,11 @@ fn serve(a: ServeArgs) -> ExitCode {
     };
     cfg.limits.max_body_bytes = a.max_body_bytes;
     cfg.limits.max_concurrent_locates = a.max_concurrent_locates;
+    cfg.jobs.concurrency = a.job_concurrency.max(1);
+    cfg.jobs.lease = std::time::Duration::from_millis(a.job_lease_ms.max(300));
+    cfg.jobs.heartbeat = cfg.jobs.lease / 3;
+    cfg.jobs.poll = cfg.jobs.poll.min(cfg.jobs.lease / 3);
+    cfg.callback_allow_hosts = a.callback_allow_hosts;
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

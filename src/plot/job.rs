@@ -11,7 +11,6 @@ use std::fmt::Write;
 
 const BLUE: &str = "#1f77b4";
 const GREEN: &str = "#2ca02c";
-const DARK: &str = "#222222";
 const RED: &str = "#d62728";
 
 type V3 = [f64; 3];
@@ -64,7 +63,11 @@ fn positions(job: &Value) -> Vec<Position> {
             let status = p
                 .get("status")
                 .and_then(Value::as_str)
-                .unwrap_or(if centre.is_some() { "succeeded" } else { "failed" })
+                .unwrap_or(if centre.is_some() {
+                    "succeeded"
+                } else {
+                    "failed"
+                })
                 .to_string();
             let err = p.get("error");
             let note = err
@@ -116,7 +119,9 @@ fn tangent(n: V3) -> Option<V3> {
 /// a job document holding it under `result`.
 pub fn job_svg(job: &Value) -> String {
     let inner = if job.get("positions").is_none() {
-        job.get("result").filter(|r| r.get("positions").is_some()).unwrap_or(job)
+        job.get("result")
+            .filter(|r| r.get("positions").is_some())
+            .unwrap_or(job)
     } else {
         job
     };
@@ -132,10 +137,27 @@ pub fn job_svg(job: &Value) -> String {
 
     let mut body = String::with_capacity(32 * 1024);
     let title = match job.get("id").and_then(Value::as_str) {
-        Some(id) => format!("Job {} · {} position{}", svg::truncate(id, 40), pos.len(), if pos.len() == 1 { "" } else { "s" }),
-        None => format!("Job · {} position{}", pos.len(), if pos.len() == 1 { "" } else { "s" }),
+        Some(id) => format!(
+            "Job {} · {} position{}",
+            svg::truncate(id, 40),
+            pos.len(),
+            if pos.len() == 1 { "" } else { "s" }
+        ),
+        None => format!(
+            "Job · {} position{}",
+            pos.len(),
+            if pos.len() == 1 { "" } else { "s" }
+        ),
     };
-    text(&mut body, 400.0, 28.0, FONT_TITLE + 3.0, "middle", "font-weight=\"bold\" class=\"title\"", &title);
+    text(
+        &mut body,
+        400.0,
+        28.0,
+        FONT_TITLE + 3.0,
+        "middle",
+        "font-weight=\"bold\" class=\"title\"",
+        &title,
+    );
 
     // the port plane: the first result's normal; the origin: truth, fused, or the first centre
     let t = pos
@@ -186,7 +208,11 @@ pub fn job_svg(job: &Value) -> String {
         grow(c, 0.0);
     }
     let span = (bu.1 - bu.0).max(bv.1 - bv.0);
-    let pad = if span.is_finite() { (0.15 * span).max(0.5) } else { 1.0 };
+    let pad = if span.is_finite() {
+        (0.15 * span).max(0.5)
+    } else {
+        1.0
+    };
     let f = Frame::equal_aspect(
         PLOT_LEFT,
         70.0,
@@ -210,7 +236,15 @@ pub fn job_svg(job: &Value) -> String {
     f.axes(&mut body, &u_title, "z (mm)", 0.0);
     body.push_str("<g clip-path=\"url(#clip-job)\">\n");
     if origin.is_none() {
-        text(&mut body, 400.0, f.top + 0.5 * f.height, FONT_CAPTION, "middle", "", "no position was located");
+        text(
+            &mut body,
+            400.0,
+            f.top + 0.5 * f.height,
+            FONT_CAPTION,
+            "middle",
+            "",
+            "no position was located",
+        );
     }
 
     let error_bars = |out: &mut String, s: f64, z: f64, e: f64, color: &str| {
@@ -298,7 +332,10 @@ pub fn job_svg(job: &Value) -> String {
 
     let mut items = vec![(Marker::Dot(BLUE), "position centre ± 1σ".to_string())];
     if fused_c.is_some() {
-        items.push((Marker::Diamond { filled: true }, "fused centre ± 1σ (green)".to_string()));
+        items.push((
+            Marker::Diamond { filled: true },
+            "fused centre ± 1σ (green)".to_string(),
+        ));
     }
     if truth.is_some() {
         items.push((Marker::Ring(RED), "truth".to_string()));
@@ -338,7 +375,8 @@ pub fn job_svg(job: &Value) -> String {
     for p in &pos {
         // this position's error figures: the first unused entry with its label
         let m = per.iter().enumerate().find(|(i, e)| {
-            !taken[*i] && e.get("label").map(|l| label_of(Some(l), usize::MAX)) == Some(p.label.clone())
+            !taken[*i]
+                && e.get("label").map(|l| label_of(Some(l), usize::MAX)) == Some(p.label.clone())
         });
         let (err, err3) = match m {
             Some((i, e)) if p.centre.is_some() => {
@@ -353,7 +391,15 @@ pub fn job_svg(job: &Value) -> String {
             svg::esc(&p.label),
             svg::esc(&status_text(p))
         );
-        text(&mut body, cols[0].0, y, FONT, "start", "", &svg::truncate(&p.label, 22));
+        text(
+            &mut body,
+            cols[0].0,
+            y,
+            FONT,
+            "start",
+            "",
+            &svg::truncate(&p.label, 22),
+        );
         text(&mut body, cols[1].0, y, FONT, "start", "", &status_text(p));
         match p.centre {
             Some(c) => {
@@ -366,23 +412,51 @@ pub fn job_svg(job: &Value) -> String {
                     } else {
                         "n/a".to_string()
                     },
-                    if err.is_finite() { val(err, 2) } else { "—".to_string() },
-                    if err3.is_finite() { val(err3, 2) } else { "—".to_string() },
+                    if err.is_finite() {
+                        val(err, 2)
+                    } else {
+                        "—".to_string()
+                    },
+                    if err3.is_finite() {
+                        val(err3, 2)
+                    } else {
+                        "—".to_string()
+                    },
                 ];
                 for (k, cell) in cells.iter().enumerate() {
                     text(&mut body, cols[k + 2].0, y, FONT, "end", "", cell);
                 }
             }
             None => {
-                let note = if p.note.is_empty() { "—".to_string() } else { svg::truncate(&p.note, 60) };
-                text(&mut body, 290.0, y, FONT, "start", "fill=\"#666666\"", &note);
+                let note = if p.note.is_empty() {
+                    "—".to_string()
+                } else {
+                    svg::truncate(&p.note, 60)
+                };
+                text(
+                    &mut body,
+                    290.0,
+                    y,
+                    FONT,
+                    "start",
+                    "fill=\"#666666\"",
+                    &note,
+                );
             }
         }
         body.push_str("</g>\n");
         y += 19.0;
     }
     if pos.is_empty() {
-        text(&mut body, cols[0].0, y, FONT, "start", "", "the job has no positions");
+        text(
+            &mut body,
+            cols[0].0,
+            y,
+            FONT,
+            "start",
+            "",
+            "the job has no positions",
+        );
         y += 19.0;
     }
     body.push_str("</g>\n");
@@ -397,7 +471,11 @@ pub fn job_svg(job: &Value) -> String {
             val(c[1], 2),
             val(c[2], 2),
             val(fused_u, 2),
-            if fused_conf.is_finite() { format!("{} %", val(100.0 * fused_conf, 2)) } else { "n/a".to_string() }
+            if fused_conf.is_finite() {
+                format!("{} %", val(100.0 * fused_conf, 2))
+            } else {
+                "n/a".to_string()
+            }
         ),
         None => "Fused centre: none".to_string(),
     });

@@ -113,7 +113,12 @@ fn used_yaw(scan: &Scan, resp: &LocateResponse) -> f64 {
 
 /// Every sample whose beam meets the wall within `limit` of the centre along
 /// the wall, with the signed depth of its return (+ towards the sensor).
-fn wall_samples(scan: &Scan, resp: &LocateResponse, pl: &Plane, limit: f64) -> Vec<(f64, f64, Option<f64>)> {
+fn wall_samples(
+    scan: &Scan,
+    resp: &LocateResponse,
+    pl: &Plane,
+    limit: f64,
+) -> Vec<(f64, f64, Option<f64>)> {
     let yaw = used_yaw(scan, resp);
     let mut out = Vec::new();
     for r in &scan.rotations {
@@ -139,7 +144,10 @@ fn wall_samples(scan: &Scan, resp: &LocateResponse, pl: &Plane, limit: f64) -> V
             if !(s.is_finite() && s.abs() <= limit) {
                 continue;
             }
-            let ok_quality = r.quality.as_ref().is_none_or(|q| q.get(i).is_none_or(|&q| q != 0));
+            let ok_quality = r
+                .quality
+                .as_ref()
+                .is_none_or(|q| q.get(i).is_none_or(|&q| q != 0));
             let d = r.distance_mm[i];
             let depth = if d > 0.0 && d.is_finite() && ok_quality {
                 let p = [p0[0] + d * ux, p0[1] + d * uy, z];
@@ -212,7 +220,11 @@ fn ellipse(cov: &[[f64; 3]; 3], t: V3) -> Option<(f64, f64, f64)> {
         return None;
     }
     let theta = 0.5 * (2.0 * b).atan2(a - d);
-    Some((l1.sqrt(), l2.sqrt(), if theta.is_finite() { theta } else { 0.0 }))
+    Some((
+        l1.sqrt(),
+        l2.sqrt(),
+        if theta.is_finite() { theta } else { 0.0 },
+    ))
 }
 
 /// The smallest factor of 1, 2, 5 × 10^n that makes `px` at least `min_px`.
@@ -233,7 +245,15 @@ fn magnification(px: f64, min_px: f64) -> f64 {
 }
 
 fn heading(out: &mut String, y: f64, s: &str) {
-    text(out, PLOT_LEFT - 50.0, y, FONT_CAPTION + 1.0, "start", "font-weight=\"bold\"", s);
+    text(
+        out,
+        PLOT_LEFT - 50.0,
+        y,
+        FONT_CAPTION + 1.0,
+        "start",
+        "font-weight=\"bold\"",
+        s,
+    );
 }
 
 /// The SVG of a located port for the operator: the wall unrolled around the
@@ -245,7 +265,15 @@ pub fn result_svg(scan: &Scan, resp: &LocateResponse, opts: &PlotOptions) -> Str
         .title
         .clone()
         .unwrap_or_else(|| "Filling port located".to_string());
-    text(&mut body, 400.0, 28.0, FONT_TITLE + 3.0, "middle", "font-weight=\"bold\" class=\"title\"", &title);
+    text(
+        &mut body,
+        400.0,
+        28.0,
+        FONT_TITLE + 3.0,
+        "middle",
+        "font-weight=\"bold\" class=\"title\"",
+        &title,
+    );
 
     let plane = Plane::of(scan, resp);
     let y = wall_panel(&mut body, scan, resp, plane.as_ref(), 56.0);
@@ -260,12 +288,30 @@ pub fn result_svg(scan: &Scan, resp: &LocateResponse, opts: &PlotOptions) -> Str
 }
 
 /// Panel 1; returns the y below it.
-fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Option<&Plane>, top: f64) -> f64 {
-    heading(out, top, "1 · The wall unrolled around the port (seen from the sensor)");
+fn wall_panel(
+    out: &mut String,
+    scan: &Scan,
+    resp: &LocateResponse,
+    plane: Option<&Plane>,
+    top: f64,
+) -> f64 {
+    heading(
+        out,
+        top,
+        "1 · The wall unrolled around the port (seen from the sensor)",
+    );
     let frame_top = top + 14.0;
     let width = PLOT_RIGHT - PLOT_LEFT;
     let Some(pl) = plane else {
-        let f = Frame::equal_aspect(PLOT_LEFT, frame_top, width, 120.0, 120.0, (-1.0, 1.0), (-1.0, 1.0));
+        let f = Frame::equal_aspect(
+            PLOT_LEFT,
+            frame_top,
+            width,
+            120.0,
+            120.0,
+            (-1.0, 1.0),
+            (-1.0, 1.0),
+        );
         let _ = writeln!(out, "<g id=\"wall-panel\" class=\"panel\">");
         let _ = writeln!(
             out,
@@ -275,7 +321,15 @@ fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Optio
             P(f.width),
             P(f.height)
         );
-        text(out, 400.0, f.top + 0.5 * f.height, FONT_CAPTION, "middle", "", "no finite port centre: nothing to unroll");
+        text(
+            out,
+            400.0,
+            f.top + 0.5 * f.height,
+            FONT_CAPTION,
+            "middle",
+            "",
+            "no finite port centre: nothing to unroll",
+        );
         out.push_str("</g>\n");
         return f.bottom() + 8.0;
     };
@@ -295,7 +349,9 @@ fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Optio
         .iter()
         .map(|r| r.z_mm)
         .filter(|z| z.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), z| (a.min(z), b.max(z)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), z| {
+            (a.min(z), b.max(z))
+        });
     zlo = zlo.max(cz - limit);
     zhi = zhi.min(cz + limit);
     if !(zlo <= zhi) {
@@ -330,7 +386,12 @@ fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Optio
         D(band, 3)
     );
     f.clip_path(out, "clip-wall");
-    f.axes(out, "along the wall from the port centre (mm)", "z (mm)", 0.0);
+    f.axes(
+        out,
+        "along the wall from the port centre (mm)",
+        "z (mm)",
+        0.0,
+    );
     out.push_str("<g clip-path=\"url(#clip-wall)\">\n");
 
     // samples, by class
@@ -459,16 +520,41 @@ fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Optio
 
     let count = |c: Class| samples.iter().filter(|s| s.class == c).count();
     let mut items = vec![
-        (Marker::Dot(BLUE), format!("wall (|depth| ≤ {} mm): {}", D(band, 1), count(Class::Wall))),
-        (Marker::Dot(ORANGE), format!("behind the port (> {BEHIND_MM} mm): {}", count(Class::Behind))),
-        (Marker::Square(RED), format!("outlier: {}", count(Class::Outlier))),
-        (Marker::Cross(GREY), format!("no return: {}", count(Class::Dropout))),
-        (Marker::Diamond { filled: true }, format!("edge point used: {n_used}")),
-        (Marker::Diamond { filled: false }, format!("edge point rejected: {n_rejected}")),
+        (
+            Marker::Dot(BLUE),
+            format!("wall (|depth| ≤ {} mm): {}", D(band, 1), count(Class::Wall)),
+        ),
+        (
+            Marker::Dot(ORANGE),
+            format!(
+                "behind the port (> {BEHIND_MM} mm): {}",
+                count(Class::Behind)
+            ),
+        ),
+        (
+            Marker::Square(RED),
+            format!("outlier: {}", count(Class::Outlier)),
+        ),
+        (
+            Marker::Cross(GREY),
+            format!("no return: {}", count(Class::Dropout)),
+        ),
+        (
+            Marker::Diamond { filled: true },
+            format!("edge point used: {n_used}"),
+        ),
+        (
+            Marker::Diamond { filled: false },
+            format!("edge point rejected: {n_rejected}"),
+        ),
     ];
     if r_ok {
         items.push((
-            Marker::Line { color: GREEN, dash: false, width: 1.8 },
+            Marker::Line {
+                color: GREEN,
+                dash: false,
+                width: 1.8,
+            },
             format!("fitted circle r = {} mm", val(r, 2)),
         ));
     }
@@ -483,7 +569,11 @@ fn wall_panel(out: &mut String, scan: &Scan, resp: &LocateResponse, plane: Optio
     ));
     if is_paper {
         items.push((
-            Marker::Line { color: PURPLE, dash: true, width: 1.5 },
+            Marker::Line {
+                color: PURPLE,
+                dash: true,
+                width: 1.5,
+            },
             "paper target sections".to_string(),
         ));
     }
@@ -537,7 +627,10 @@ fn top_panel(
             let r = &scan.rotations[ri];
             for k in 0..r.len().min(r.distance_mm.len()) {
                 let d = r.distance_mm[k];
-                let ok_quality = r.quality.as_ref().is_none_or(|q| q.get(k).is_none_or(|&q| q != 0));
+                let ok_quality = r
+                    .quality
+                    .as_ref()
+                    .is_none_or(|q| q.get(k).is_none_or(|&q| q != 0));
                 if !(d > 0.0 && d.is_finite() && ok_quality) {
                     continue;
                 }
@@ -565,7 +658,11 @@ fn top_panel(
         grow(pl.c[0], pl.c[1]);
     }
     let span = (bx.1 - bx.0).max(by.1 - by.0);
-    let pad = if span.is_finite() { (0.06 * span).max(20.0) } else { 20.0 };
+    let pad = if span.is_finite() {
+        (0.06 * span).max(20.0)
+    } else {
+        20.0
+    };
     let f = Frame::equal_aspect(
         PLOT_LEFT,
         top + 14.0,
@@ -585,9 +682,18 @@ fn top_panel(
     f.axes(out, "world x (mm)", "world y (mm)", 0.0);
     out.push_str("<g clip-path=\"url(#clip-top)\">\n");
     let shown: Vec<&(f64, f64)> = pts.iter().filter(|p| f.contains(p.0, p.1, 3.0)).collect();
-    let _ = writeln!(out, "<g class=\"layer-samples\" data-count=\"{}\" fill=\"{BLUE}\">", shown.len());
+    let _ = writeln!(
+        out,
+        "<g class=\"layer-samples\" data-count=\"{}\" fill=\"{BLUE}\">",
+        shown.len()
+    );
     for p in &shown {
-        let _ = writeln!(out, "<circle cx=\"{}\" cy=\"{}\" r=\"1.4\"/>", P(f.x(p.0)), P(f.y(p.1)));
+        let _ = writeln!(
+            out,
+            "<circle cx=\"{}\" cy=\"{}\" r=\"1.4\"/>",
+            P(f.x(p.0)),
+            P(f.y(p.1))
+        );
     }
     out.push_str("</g>\n");
 
@@ -680,17 +786,38 @@ fn top_panel(
     out.push_str("</g>\n</g>\n");
 
     let items = vec![
-        (Marker::Dot(BLUE), format!("returns of this layer ({} rotations)", layer.map_or(0, |i| groups[i].1.len()))),
+        (
+            Marker::Dot(BLUE),
+            format!(
+                "returns of this layer ({} rotations)",
+                layer.map_or(0, |i| groups[i].1.len())
+            ),
+        ),
         (Marker::Dot(DARK), "sensor".to_string()),
         (
-            Marker::Line { color: GREY, dash: true, width: 1.6 },
+            Marker::Line {
+                color: GREY,
+                dash: true,
+                width: 1.6,
+            },
             format!("nominal 0° mark (yaw {}°)", val(scan.sensor.yaw_deg, 2)),
         ),
         (
-            Marker::Line { color: DARK, dash: false, width: 1.6 },
+            Marker::Line {
+                color: DARK,
+                dash: false,
+                width: 1.6,
+            },
             format!("corrected 0° mark (yaw {}°)", val(yaw, 2)),
         ),
-        (Marker::Line { color: GREEN, dash: false, width: 1.5 }, "wall fit".to_string()),
+        (
+            Marker::Line {
+                color: GREEN,
+                dash: false,
+                width: 1.5,
+            },
+            "wall fit".to_string(),
+        ),
         (Marker::Ring(RED), "port centre".to_string()),
     ];
     let y = legend(out, f.bottom() + 48.0, &items);

@@ -125,14 +125,27 @@ pub(crate) fn close(out: &mut String) {
 }
 
 /// A text element. `anchor` is start, middle or end.
-pub(crate) fn text(out: &mut String, x: f64, y: f64, size: f64, anchor: &str, extra: &str, s: &str) {
+pub(crate) fn text(
+    out: &mut String,
+    x: f64,
+    y: f64,
+    size: f64,
+    anchor: &str,
+    extra: &str,
+    s: &str,
+) {
     let _ = writeln!(
         out,
-        "<text x=\"{}\" y=\"{}\" font-size=\"{}\" text-anchor=\"{}\" fill=\"#222222\"{}{}>{}</text>",
+        "<text x=\"{}\" y=\"{}\" font-size=\"{}\" text-anchor=\"{}\"{}{}{}>{}</text>",
         P(x),
         P(y),
         P(size.max(FONT)),
         anchor,
+        if extra.contains("fill=") {
+            ""
+        } else {
+            " fill=\"#222222\""
+        },
         if extra.is_empty() { "" } else { " " },
         extra,
         esc(s)
@@ -251,7 +264,11 @@ impl Frame {
             P(self.height)
         );
         out.push_str("<g class=\"grid\" stroke=\"#e2e2e2\" stroke-width=\"1\">\n");
-        let ut = ticks(self.u_min - u_origin, self.u_max - u_origin, (self.width / 80.0).max(2.0));
+        let ut = ticks(
+            self.u_min - u_origin,
+            self.u_max - u_origin,
+            (self.width / 80.0).max(2.0),
+        );
         let vt = ticks(self.v_min, self.v_max, (self.height / 50.0).max(2.0));
         for &(t, _) in &ut {
             let x = self.x(t + u_origin);
@@ -309,10 +326,26 @@ impl Frame {
         }
         out.push_str("</g>\n");
         for (t, label) in &ut {
-            text(out, self.x(t + u_origin), self.bottom() + 18.0, FONT, "middle", "class=\"tick-label\"", label);
+            text(
+                out,
+                self.x(t + u_origin),
+                self.bottom() + 18.0,
+                FONT,
+                "middle",
+                "class=\"tick-label\"",
+                label,
+            );
         }
         for (t, label) in &vt {
-            text(out, self.left - 8.0, self.y(*t) + 4.0, FONT, "end", "class=\"tick-label\"", label);
+            text(
+                out,
+                self.left - 8.0,
+                self.y(*t) + 4.0,
+                FONT,
+                "end",
+                "class=\"tick-label\"",
+                label,
+            );
         }
         text(
             out,
@@ -415,8 +448,14 @@ pub(crate) enum Marker {
     Dot(&'static str),
     Square(&'static str),
     Cross(&'static str),
-    Diamond { filled: bool },
-    Line { color: &'static str, dash: bool, width: f64 },
+    Diamond {
+        filled: bool,
+    },
+    Line {
+        color: &'static str,
+        dash: bool,
+        width: f64,
+    },
     Ring(&'static str),
     Ellipse(&'static str),
     Plus(&'static str),
@@ -425,7 +464,12 @@ pub(crate) enum Marker {
 pub(crate) fn marker(out: &mut String, m: Marker, x: f64, y: f64) {
     match m {
         Marker::Dot(c) => {
-            let _ = writeln!(out, "<circle cx=\"{}\" cy=\"{}\" r=\"2\" fill=\"{c}\"/>", P(x), P(y));
+            let _ = writeln!(
+                out,
+                "<circle cx=\"{}\" cy=\"{}\" r=\"2\" fill=\"{c}\"/>",
+                P(x),
+                P(y)
+            );
         }
         Marker::Square(c) => {
             let _ = writeln!(
@@ -548,7 +592,10 @@ mod tests {
 
     #[test]
     fn escapes_markup() {
-        assert_eq!(esc("a<b & \"c\" 'd'>"), "a&lt;b &amp; &quot;c&quot; &apos;d&apos;&gt;");
+        assert_eq!(
+            esc("a<b & \"c\" 'd'>"),
+            "a&lt;b &amp; &quot;c&quot; &apos;d&apos;&gt;"
+        );
         assert_eq!(esc("x\u{1}y"), "x y");
     }
 
