@@ -20,6 +20,30 @@ pub struct Config {
     /// Hosts (or host:port) a job's callback_url may name. Empty: none.
     pub callback_allow_hosts: Vec<String>,
     pub callback_timeout: Duration,
+    pub retention: Retention,
+}
+
+/// How long finished jobs, unreferenced captures and idempotency keys are
+/// kept, and how often the service prunes.
+#[derive(Debug, Clone)]
+pub struct Retention {
+    pub finished_jobs: Duration,
+    pub captures: Duration,
+    /// Never less than 24 h, whatever is set.
+    pub idempotency_keys: Duration,
+    pub every: Duration,
+}
+
+impl Default for Retention {
+    fn default() -> Self {
+        let day = Duration::from_secs(24 * 3600);
+        Retention {
+            finished_jobs: day * 30,
+            captures: day * 30,
+            idempotency_keys: day,
+            every: Duration::from_secs(3600),
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -92,6 +116,7 @@ impl Default for Config {
             jobs: Jobs::default(),
             callback_allow_hosts: Vec::new(),
             callback_timeout: Duration::from_secs(5),
+            retention: Retention::default(),
         }
     }
 }

@@ -44,6 +44,9 @@ struct ServeArgs {
     /// How long a claimed job is held without a heartbeat (heartbeats every third of it).
     #[arg(long, env = "PORTLOC_JOB_LEASE_MS", default_value_t = 30_000)]
     job_lease_ms: u64,
+    /// Days finished jobs and unreferenced captures are kept.
+    #[arg(long, env = "PORTLOC_RETENTION_DAYS", default_value_t = 30)]
+    retention_days: u64,
     /// Hosts a job's callback_url may name (comma-separated).
     #[arg(long, env = "PORTLOC_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
     callback_allow_hosts: Vec<String>,
@@ -119,6 +122,9 @@ fn serve(a: ServeArgs) -> ExitCode {
     cfg.jobs.heartbeat = cfg.jobs.lease / 3;
     cfg.jobs.poll = cfg.jobs.poll.min(cfg.jobs.lease / 3);
     cfg.callback_allow_hosts = a.callback_allow_hosts;
+    let keep = std::time::Duration::from_secs(24 * 3600 * a.retention_days.max(1));
+    cfg.retention.finished_jobs = keep;
+    cfg.retention.captures = keep;
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -306,3 +306,92 @@ async fn csv_captures_name_the_bad_line() {
         .unwrap();
     assert_eq!(r.status(), 422, "the pose is required");
 }
+
+#[tokio::test]
+async fn capture_agents_append_layer_by_layer() {
+    let app = spawn_app().await;
+    let empty = json!({"sensor": {"x_mm": 302.0, "y_mm": 305.0, "yaw_deg": 90.0}, "layers": [
+        {"z_mm": 144.0, "angle_deg": [179.0, 180.0, 181.0], "distance_mm": [305.0, 305.0, 305.0]}]});
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&empty)
+        .send()
+        .await
+        .unwrap();
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let ultra =
+        std::fs::read_to_string(fixtures_dir().join("formats/ultra_simple_sample.txt")).unwrap();
+    let r = app
+        .client
+        .post(app.url(&format!("/v1/captures/{id}/layers?z_mm=146")))
+        .header("content-type", "text/plain")
+        .body(ultra)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(
+        v["layers"], 3,
+        "one rotation plus the two of the ultra_simple sample: {v}"
+    );
+    let ros = std::fs::read(fixtures_dir().join("formats/rosbridge_laserscan.json")).unwrap();
+    let r = app
+        .client
+        .post(app.url(&format!("/v1/captures/{id}/layers?z_mm=148")))
+        .header("content-type", "application/json")
+        .body(ros)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["layers"], 5, "{v}");
+    let cap: Value = app
+        .client
+        .get(app.url(&format!("/v1/captures/{id}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let layers = cap["scan"]["layers"].as_array().unwrap();
+    assert_eq!(layers[1]["z_mm"], 146.0);
+    assert_eq!(layers[4]["z_mm"], 148.0);
+    // ROS ranges are metres and ccw; the capture is cw and in mm, 0 = no return
+    assert!(layers[3]["distance_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|d| d.as_f64() == Some(0.0)));
+    assert!(layers[3]["distance_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|d| d.as_f64().unwrap() > 100.0));
+    let r = app
+        .client
+        .post(app.url(&format!("/v1/captures/{id}/layers?z_mm=150")))
+        .header("content-type", "text/plain")
+        .body("S  theta: abc Dist: 00412.50 Q: 47\n")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["line"], 1);
+    let r = app
+        .client
+        .post(app.url("/v1/captures/cap_nope/layers?z_mm=150"))
+        .header("content-type", "text/plain")
+        .body("S  theta: 1.0 Dist: 00412.50 Q: 47\n")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+}

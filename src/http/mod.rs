@@ -117,6 +117,7 @@ impl Application {
             limits: config.limits.scan_limits(),
         });
         let runner = JobRunner::spawn(storage.clone(), locator, runner_cfg, stop_jobs.clone())?;
+        spawn_pruner(storage.clone(), config.retention.clone(), stop_jobs.clone());
         let state = AppState {
             locate_permits: Arc::new(Semaphore::new(config.limits.max_concurrent_locates.max(1))),
             config: Arc::new(config),
@@ -158,6 +159,29 @@ impl Application {
         self.storage.close().await;
         served
     }
+}
+
+/// Prunes finished jobs, unreferenced captures and old idempotency keys on
+/// a tokio interval (testable under paused time), until shutdown.
+fn spawn_pruner(storage: Arc<dyn Storage>, r: crate::config::Retention, stop: CancellationToken) {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(r.every.max(std::time::Duration::from_secs(1)));
+        loop {
+            tokio::select! {
+                _ = stop.cancelled() => return,
+                _ = tick.tick() => {}
+            }
+            let policy = crate::storage::RetentionPolicy {
+                finished_jobs: r.finished_jobs,
+                captures: r.captures,
+                idempotency_keys: r.idempotency_keys,
+            };
+            match storage.prune(policy).await {
+                Ok(stats) => tracing::info!(?stats, "pruned"),
+                Err(e) => tracing::warn!(error = %e, "prune failed"),
+            }
+        }
+    });
 }
 
 async fn timeout_mw(State(state): State<AppState>, req: Request, next: Next) -> Response {
@@ -213,6 +237,7 @@ pub fn router(state: AppState) -> Router {
             "/v1/captures/{id}",
             get(store::get_capture).delete(store::delete_capture),
         )
+        .route("/v1/captures/{id}/layers", post(store::append_layers))
         .route("/v1/jobs", post(store::create_job).get(store::list_jobs))
         .route("/v1/jobs/{id}", get(store::get_job))
         .route("/v1/jobs/{id}/cancel", post(store::cancel_job))

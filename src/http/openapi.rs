@@ -7,7 +7,7 @@ use utoipa::OpenApi;
 #[derive(OpenApi)]
 #[openapi(
     info(title = "portloc", description = "Locates a tanker's filling port from layered RPLIDAR scans. Millimetres and degrees everywhere; errors are RFC 9457 problem+json with a stable type /problems/<slug>."),
-    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json),
+    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
         Point3, EdgePointDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,

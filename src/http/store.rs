@@ -383,3 +383,122 @@ pub async fn cancel_job(State(st): State<AppState>, Path(id): Path<String>) -> R
         ))),
     }
 }
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct AppendQuery {
+    /// Height of the appended rotations (mm).
+    pub z_mm: f64,
+}
+
+/// Append the rotations of one slide height to a capture, as the capture
+/// agent records them: RPLIDAR `ultra_simple` output (`text/plain`) or ROS
+/// `sensor_msgs/LaserScan` messages as rosbridge JSON (`application/json`),
+/// converted to the capture's conventions.
+#[utoipa::path(post, path = "/v1/captures/{id}/layers", tag = "captures",
+    params(("id" = String, Path, description = "Capture id"), AppendQuery),
+    request_body(content(
+        (String = "text/plain"),
+        (serde_json::Value = "application/json")
+    )),
+    responses(
+        (status = 200, description = "The capture after the append", body = CaptureCreated),
+        (status = 400, description = "A malformed line or message (line and column named)", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such capture", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The capture changed concurrently; retry", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Too large", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither text/plain nor application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid values", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn append_layers(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<AppendQuery>,
+    headers: HeaderMap,
+    body: Body,
+) -> Res {
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let ultra = ct.starts_with("text/plain");
+    if !ultra {
+        require_json(&headers)?;
+    }
+    if !q.z_mm.is_finite() {
+        return Err(ProblemResponse(Problem::at(
+            Kind::ValidationFailed,
+            "/z_mm",
+            "must be finite",
+        )));
+    }
+    let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
+    let fmt_err = |e: crate::formats::FormatError| {
+        let mut p = Problem::new(Kind::InvalidCapture, e.to_string());
+        p.line = Some(e.line);
+        p.column = e.column.clone();
+        ProblemResponse(p)
+    };
+    for _ in 0..3 {
+        let Some(c) = st.storage.get_capture(&id).await.map_err(sp)? else {
+            return Err(ProblemResponse(Problem::new(
+                Kind::NotFound,
+                format!("no capture {id:?}"),
+            )));
+        };
+        let mut scan: ScanDto = api::decode_json(&c.body)?;
+        let dir: engine::AngleDirection = scan.sensor.angle_direction.into();
+        let mut rotations = if ultra {
+            let text = std::str::from_utf8(&bytes)
+                .map_err(|_| ProblemResponse(Problem::new(Kind::InvalidCapture, "not UTF-8")))?;
+            let mut r = crate::formats::parse_ultra_simple(text, q.z_mm).map_err(fmt_err)?;
+            if dir == engine::AngleDirection::Ccw {
+                // ultra_simple angles are clockwise (RPLIDAR)
+                for rot in &mut r {
+                    for a in &mut rot.angle_deg {
+                        *a = (360.0 - *a).rem_euclid(360.0);
+                    }
+                }
+            }
+            r
+        } else {
+            crate::formats::parse_rosbridge(&bytes, q.z_mm, dir).map_err(fmt_err)?
+        };
+        if rotations.is_empty() {
+            return Err(ProblemResponse(Problem::new(
+                Kind::InvalidCapture,
+                "the body holds no samples",
+            )));
+        }
+        scan.layers.extend(rotations.drain(..).map(|r| LayerDto {
+            z_mm: r.z_mm,
+            angle_deg: r.angle_deg,
+            distance_mm: r.distance_mm,
+            quality: r.quality,
+        }));
+        let domain: engine::Scan = scan.clone().into();
+        domain
+            .validate(&st.config.limits.scan_limits())
+            .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
+        let body = serde_json::to_vec(&scan)
+            .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+        let new = NewCapture {
+            layers: domain.rotations.len() as u64,
+            samples: domain.sample_count() as u64,
+            body,
+        };
+        if let Some(meta) = st
+            .storage
+            .replace_capture(&id, &c.meta.sha256, new)
+            .await
+            .map_err(sp)?
+        {
+            return Ok(Json(CaptureCreated::from(meta)).into_response());
+        }
+    }
+    Err(ProblemResponse(
+        Problem::new(Kind::Conflict, "the capture changed while appending; retry").retry_after(1),
+    ))
+}

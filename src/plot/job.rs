@@ -353,12 +353,12 @@ pub fn job_svg(job: &Value) -> String {
     let cols: [(f64, &str, &str); 8] = [
         (PLOT_LEFT - 50.0, "start", "position"),
         (205.0, "start", "status"),
-        (360.0, "end", "along (mm)"),
-        (440.0, "end", "z (mm)"),
-        (510.0, "end", "1σ (mm)"),
-        (600.0, "end", "confidence"),
-        (690.0, "end", "error (mm)"),
-        (780.0, "end", "3D error (mm)"),
+        (350.0, "end", "along (mm)"),
+        (420.0, "end", "z (mm)"),
+        (480.0, "end", "1σ (mm)"),
+        (570.0, "end", "confidence"),
+        (665.0, "end", "error (mm)"),
+        (775.0, "end", "3D error (mm)"),
     ];
     body.push_str("<g id=\"positions-table\" class=\"table\">\n");
     for (x, anchor, h) in cols {

@@ -2,13 +2,14 @@
 //! view of one layer, and a caption.
 
 use super::svg::{
-    self, clip_segment, legend, marker, text, val, Frame, Marker, D, FONT, FONT_CAPTION,
-    FONT_TITLE, P, PLOT_LEFT, PLOT_RIGHT,
+    self, clip_segment, legend, text, val, Frame, Marker, D, FONT, FONT_CAPTION, FONT_TITLE, P,
+    PLOT_LEFT, PLOT_RIGHT,
 };
 use super::PlotOptions;
 use crate::api::dto::{LocateResponse, MethodDto};
 use crate::engine::scan::group_by_height;
 use crate::engine::Scan;
+use std::collections::HashSet;
 use std::fmt::Write;
 
 const BLUE: &str = "#1f77b4";
@@ -395,21 +396,56 @@ fn wall_panel(
     out.push_str("<g clip-path=\"url(#clip-wall)\">\n");
 
     // samples, by class
-    for (class, name, m) in [
-        (Class::Dropout, "samples-dropout", Marker::Cross(GREY)),
-        (Class::Behind, "samples-behind", Marker::Dot(ORANGE)),
-        (Class::Wall, "samples-wall", Marker::Dot(BLUE)),
-        (Class::Outlier, "samples-outlier", Marker::Square(RED)),
+    // One path per class: zero-length round (square) capped segments are
+    // dots (squares). Markers on the same pixel are drawn once, so the plot
+    // stays small.
+    for (class, name, paint) in [
+        (
+            Class::Dropout,
+            "samples-dropout",
+            format!("stroke=\"{GREY}\" stroke-width=\"1.2\""),
+        ),
+        (
+            Class::Behind,
+            "samples-behind",
+            format!("stroke=\"{ORANGE}\" stroke-width=\"4\" stroke-linecap=\"round\""),
+        ),
+        (
+            Class::Wall,
+            "samples-wall",
+            format!("stroke=\"{BLUE}\" stroke-width=\"4\" stroke-linecap=\"round\""),
+        ),
+        (
+            Class::Outlier,
+            "samples-outlier",
+            format!("stroke=\"{RED}\" stroke-width=\"3.5\" stroke-linecap=\"square\""),
+        ),
     ] {
         let sel: Vec<&WallSample> = samples
             .iter()
             .filter(|s| s.class == class && f.contains(s.s, s.z, 4.0))
             .collect();
-        let _ = writeln!(out, "<g class=\"{name}\" data-count=\"{}\">", sel.len());
-        for s in sel {
-            marker(out, m, f.x(s.s), f.y(s.z));
+        let mut d = String::new();
+        let mut seen = HashSet::new();
+        for s in &sel {
+            let (x, y) = (f.x(s.s), f.y(s.z));
+            if !seen.insert((x.round() as i64, y.round() as i64)) {
+                continue;
+            }
+            let _ = if class == Class::Dropout {
+                write!(d, "M{} {}l5 5m0-5l-5 5", P(x - 2.5), P(y - 2.5))
+            } else {
+                write!(d, "M{} {}h0", P(x), P(y))
+            };
         }
-        out.push_str("</g>\n");
+        if d.is_empty() {
+            d.push_str("M0 0");
+        }
+        let _ = writeln!(
+            out,
+            "<path class=\"{name}\" data-count=\"{}\" fill=\"none\" {paint} d=\"{d}\"/>",
+            sel.len()
+        );
     }
 
     // the paper's target sections
@@ -438,7 +474,7 @@ fn wall_panel(
                 text(
                     out,
                     f.left + 6.0,
-                    y - 5.0,
+                    if label.starts_with("bottom") { y + 15.0 } else { y - 5.0 },
                     FONT,
                     "start",
                     &format!("class=\"target-section-label\" fill=\"{PURPLE}\" stroke=\"#ffffff\" stroke-width=\"3\" paint-order=\"stroke\""),
@@ -682,20 +718,22 @@ fn top_panel(
     f.axes(out, "world x (mm)", "world y (mm)", 0.0);
     out.push_str("<g clip-path=\"url(#clip-top)\">\n");
     let shown: Vec<&(f64, f64)> = pts.iter().filter(|p| f.contains(p.0, p.1, 3.0)).collect();
+    let mut d = String::new();
+    let mut seen = HashSet::new();
+    for p in &shown {
+        let (x, y) = (f.x(p.0), f.y(p.1));
+        if seen.insert((x.round() as i64, y.round() as i64)) {
+            let _ = write!(d, "M{} {}h0", P(x), P(y));
+        }
+    }
+    if d.is_empty() {
+        d.push_str("M0 0");
+    }
     let _ = writeln!(
         out,
-        "<g class=\"layer-samples\" data-count=\"{}\" fill=\"{BLUE}\">",
+        "<path class=\"layer-samples\" data-count=\"{}\" fill=\"none\" stroke=\"{BLUE}\" stroke-width=\"3\" stroke-linecap=\"round\" d=\"{d}\"/>",
         shown.len()
     );
-    for p in &shown {
-        let _ = writeln!(
-            out,
-            "<circle cx=\"{}\" cy=\"{}\" r=\"1.4\"/>",
-            P(f.x(p.0)),
-            P(f.y(p.1))
-        );
-    }
-    out.push_str("</g>\n");
 
     // the wall fit's trace
     if let Some(pl) = plane {

@@ -381,7 +381,7 @@ pub(crate) fn ticks(lo: f64, hi: f64, target: f64) -> Vec<(f64, String)> {
     let step = [1.0, 2.0, 5.0, 10.0]
         .iter()
         .map(|m| m * mag)
-        .find(|s| *s >= raw)
+        .find(|s| *s >= 0.7 * raw)
         .unwrap_or(10.0 * mag);
     if !(step.is_finite() && step > 0.0) {
         return Vec::new();

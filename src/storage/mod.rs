@@ -379,6 +379,14 @@ pub trait Storage: Send + Sync + 'static {
 
     /// Stores a capture in one statement: after a crash it exists whole or not at all.
     async fn put_capture(&self, capture: NewCapture) -> Result<CaptureMeta>;
+    /// Replaces a capture's body in one statement if its sha256 is still
+    /// `expected_sha256` (appending layers): `None` if it is gone or changed.
+    async fn replace_capture(
+        &self,
+        id: &str,
+        expected_sha256: &str,
+        capture: NewCapture,
+    ) -> Result<Option<CaptureMeta>>;
     async fn get_capture(&self, id: &str) -> Result<Option<Capture>>;
     async fn get_capture_meta(&self, id: &str) -> Result<Option<CaptureMeta>>;
     /// Newest first; `limit` in 1..=1000.

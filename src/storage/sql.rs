@@ -48,6 +48,10 @@ pub(crate) const PING: &str = "SELECT 1";
 pub(crate) const INSERT_CAPTURE: &str =
     "INSERT INTO captures (id, created_at_us, layers, samples, sha256, size_bytes, body) \
      VALUES ($1, $2, $3, $4, $5, $6, $7)";
+/// `$1` id, `$2` the sha256 the body must still have, then the new values.
+pub(crate) const REPLACE_CAPTURE: &str =
+    "UPDATE captures SET layers = $3, samples = $4, sha256 = $5, size_bytes = $6, body = $7 \
+     WHERE id = $1 AND sha256 = $2";
 pub(crate) const GET_CAPTURE: &str = concat!(
     "SELECT ",
     capture_columns!(),

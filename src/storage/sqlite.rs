@@ -258,6 +258,33 @@ impl Storage for SqliteStorage {
         Ok(meta)
     }
 
+    async fn replace_capture(
+        &self,
+        id: &str,
+        expected_sha256: &str,
+        capture: NewCapture,
+    ) -> Result<Option<CaptureMeta>> {
+        let as_i64 = |what: &str, v: u64| {
+            i64::try_from(v)
+                .map_err(|_| StorageError::InvalidArgument(format!("{what} is too large")))
+        };
+        let sha = sha256_hex(&capture.body);
+        let done = sqlx::query(sql::REPLACE_CAPTURE)
+            .bind(id)
+            .bind(expected_sha256)
+            .bind(as_i64("layers", capture.layers)?)
+            .bind(as_i64("samples", capture.samples)?)
+            .bind(&sha)
+            .bind(as_i64("size", capture.body.len() as u64)?)
+            .bind(capture.body)
+            .execute(&self.writer)
+            .await?;
+        if done.rows_affected() == 0 {
+            return Ok(None);
+        }
+        self.get_capture_meta(id).await
+    }
+
     async fn get_capture(&self, id: &str) -> Result<Option<Capture>> {
         let Some(row) = sqlx::query(sql::GET_CAPTURE)
             .bind(id)
