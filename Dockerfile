@@ -19,14 +19,15 @@ ENV CARGO_TARGET_DIR=/build/target
 # 1. Dependencies, in a layer of their own: only Cargo.toml and Cargo.lock
 #    invalidate it. Dummy targets stand in for the crate's own sources so
 #    that `cargo build` compiles (and the layer caches) every dependency.
-#    benches/engine.rs is declared by a [[bench]] section, and cargo refuses
-#    a manifest whose declared target file is missing, so it gets a stub
-#    too (benches are not built by `cargo build --release`).
+#    benches/engine.rs and benches/jobs.rs are declared by [[bench]] sections,
+#    and cargo refuses a manifest whose declared target file is missing, so
+#    they get stubs too (benches are not built by `cargo build --release`).
 COPY Cargo.toml Cargo.lock ./
 RUN mkdir -p src benches \
  && echo 'fn main() {}' > src/main.rs \
  && echo '' > src/lib.rs \
  && echo 'fn main() {}' > benches/engine.rs \
+ && echo 'fn main() {}' > benches/jobs.rs \
  && cargo build --release --locked \
  && rm -rf src
 

@@ -21,6 +21,42 @@ pub struct Config {
     pub callback_allow_hosts: Vec<String>,
     pub callback_timeout: Duration,
     pub retention: Retention,
+    pub auth: Auth,
+    pub http: Http,
+    /// Keep a copy of an inline scan with each stored result.
+    pub results_store_inline_scans: bool,
+    /// The console's banner shows below this confidence.
+    pub low_confidence: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Auth {
+    /// `SCOPE SHA256HEX NAME` lines; with it, every route but the open ones needs a key.
+    pub api_keys_file: Option<PathBuf>,
+    /// Needed to run without keys on a non-loopback address.
+    pub allow_unauthenticated: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct Http {
+    /// Serve /metrics.
+    pub metrics: bool,
+    /// Serve /docs (Swagger UI).
+    pub docs: bool,
+    /// Serve them without a key even when auth is on.
+    pub open_metrics: bool,
+    pub open_docs: bool,
+}
+
+impl Default for Http {
+    fn default() -> Self {
+        Http {
+            metrics: true,
+            docs: true,
+            open_metrics: false,
+            open_docs: false,
+        }
+    }
 }
 
 /// How long finished jobs, unreferenced captures and idempotency keys are
@@ -31,6 +67,7 @@ pub struct Retention {
     pub captures: Duration,
     /// Never less than 24 h, whatever is set.
     pub idempotency_keys: Duration,
+    pub results: Duration,
     pub every: Duration,
 }
 
@@ -41,6 +78,7 @@ impl Default for Retention {
             finished_jobs: day * 30,
             captures: day * 30,
             idempotency_keys: day,
+            results: day * 90,
             every: Duration::from_secs(3600),
         }
     }
@@ -117,6 +155,10 @@ impl Default for Config {
             callback_allow_hosts: Vec::new(),
             callback_timeout: Duration::from_secs(5),
             retention: Retention::default(),
+            auth: Auth::default(),
+            http: Http::default(),
+            results_store_inline_scans: true,
+            low_confidence: 0.9,
         }
     }
 }

@@ -4,7 +4,9 @@
 //! `api` (wire types and use cases), `http` (axum), `storage`, `jobs`, and
 //! the CLI in `main.rs`.
 pub mod api;
+pub mod auth;
 pub mod config;
+pub mod config_file;
 pub mod engine;
 pub mod formats;
 pub mod http;

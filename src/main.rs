@@ -20,36 +20,45 @@ struct Cli {
 
 #[derive(clap::Args, Debug)]
 struct ServeArgs {
-    /// Address to listen on.
-    #[arg(long, env = "PORTLOC_ADDR", default_value = "127.0.0.1:8080")]
-    addr: std::net::SocketAddr,
-    /// Directory of the embedded SQLite database.
-    #[arg(long, env = "PORTLOC_DATA_DIR", default_value = "./data")]
-    data_dir: PathBuf,
+    /// A TOML config file (see docker/portloc.toml); env and flags override it.
+    #[arg(long, env = "PORTLOC_CONFIG")]
+    config: Option<PathBuf>,
+    /// Address to listen on (default 127.0.0.1:8080).
+    #[arg(long, env = "PORTLOC_ADDR")]
+    addr: Option<String>,
+    /// Directory of the embedded SQLite database (default ./data).
+    #[arg(long, env = "PORTLOC_DATA_DIR")]
+    data_dir: Option<PathBuf>,
     /// PostgreSQL URL, for several replicas sharing captures and jobs.
     #[arg(long, env = "PORTLOC_DATABASE_URL")]
     database_url: Option<String>,
-    /// Largest request body in bytes (after gzip decoding).
-    #[arg(long, env = "PORTLOC_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
-    max_body_bytes: usize,
-    /// Locates running at once; past it, 503 with Retry-After.
-    #[arg(long, env = "PORTLOC_MAX_CONCURRENT_LOCATES", default_value_t = 8)]
-    max_concurrent_locates: usize,
+    /// API key file: `SCOPE SHA256HEX NAME` lines (portloc keygen makes them).
+    #[arg(long = "api-keys", env = "PORTLOC_API_KEYS_FILE")]
+    api_keys: Option<PathBuf>,
+    /// Run without keys on a non-loopback address. Anyone on the network can then use the service.
+    #[arg(long, env = "PORTLOC_ALLOW_UNAUTHENTICATED")]
+    allow_unauthenticated: Option<bool>,
+    /// Largest request body in bytes, after gzip decoding (default 16 MiB).
+    #[arg(long, env = "PORTLOC_MAX_BODY_BYTES")]
+    max_body_bytes: Option<usize>,
+    /// Locates running at once; past it, 503 with Retry-After (default 8).
+    #[arg(long, env = "PORTLOC_MAX_CONCURRENT_LOCATES")]
+    max_concurrent_locates: Option<usize>,
     /// Log as JSON lines.
     #[arg(long, env = "PORTLOC_JSON_LOGS")]
-    json_logs: bool,
-    /// Job workers in this process.
-    #[arg(long, env = "PORTLOC_JOB_CONCURRENCY", default_value_t = 2)]
-    job_concurrency: usize,
-    /// How long a claimed job is held without a heartbeat (heartbeats every third of it).
-    #[arg(long, env = "PORTLOC_JOB_LEASE_MS", default_value_t = 30_000)]
-    job_lease_ms: u64,
-    /// Days finished jobs and unreferenced captures are kept.
-    #[arg(long, env = "PORTLOC_RETENTION_DAYS", default_value_t = 30)]
-    retention_days: u64,
+    json_logs: Option<bool>,
+    /// Job workers in this process (default 2).
+    #[arg(long, env = "PORTLOC_JOB_CONCURRENCY")]
+    job_concurrency: Option<usize>,
+    /// How long a claimed job is held without a heartbeat, ms (heartbeats every third of it).
+    #[arg(long, env = "PORTLOC_JOB_LEASE_MS")]
+    job_lease_ms: Option<u64>,
+    /// Days finished jobs, unreferenced captures and results are kept.
+    #[arg(long, env = "PORTLOC_RETENTION_DAYS")]
+    retention_days: Option<u64>,
     /// Hosts a job's callback_url may name (comma-separated).
     #[arg(long, env = "PORTLOC_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
-    callback_allow_hosts: Vec<String>,
+    callback_allow_hosts: Option<Vec<String>>,
 }
 
 #[derive(Subcommand)]
@@ -76,6 +85,13 @@ enum Cmd {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Make a new API key and the key-file line to add.
+    Keygen {
+        #[arg(long, default_value = "read")]
+        scope: String,
+        #[arg(long)]
+        name: String,
+    },
 }
 
 fn init_tracing(json: bool) {
@@ -107,24 +123,28 @@ async fn shutdown_signal() {
 }
 
 fn serve(a: ServeArgs) -> ExitCode {
-    init_tracing(a.json_logs);
-    let mut cfg = Config {
+    let overrides = portloc::config_file::Overrides {
         addr: a.addr,
         data_dir: a.data_dir,
         database_url: a.database_url,
         json_logs: a.json_logs,
-        ..Config::default()
+        api_keys_file: a.api_keys,
+        allow_unauthenticated: a.allow_unauthenticated,
+        max_body_bytes: a.max_body_bytes,
+        max_concurrent_locates: a.max_concurrent_locates,
+        job_concurrency: a.job_concurrency,
+        job_lease_ms: a.job_lease_ms,
+        callback_allow_hosts: a.callback_allow_hosts,
+        retention_days: a.retention_days,
     };
-    cfg.limits.max_body_bytes = a.max_body_bytes;
-    cfg.limits.max_concurrent_locates = a.max_concurrent_locates;
-    cfg.jobs.concurrency = a.job_concurrency.max(1);
-    cfg.jobs.lease = std::time::Duration::from_millis(a.job_lease_ms.max(300));
-    cfg.jobs.heartbeat = cfg.jobs.lease / 3;
-    cfg.jobs.poll = cfg.jobs.poll.min(cfg.jobs.lease / 3);
-    cfg.callback_allow_hosts = a.callback_allow_hosts;
-    let keep = std::time::Duration::from_secs(24 * 3600 * a.retention_days.max(1));
-    cfg.retention.finished_jobs = keep;
-    cfg.retention.captures = keep;
+    let cfg: Config = match portloc::config_file::load(a.config.as_deref(), &overrides) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("portloc: bad configuration: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    init_tracing(cfg.json_logs);
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -139,7 +159,7 @@ fn serve(a: ServeArgs) -> ExitCode {
         let app = match Application::build(cfg).await {
             Ok(a) => a,
             Err(e) => {
-                eprintln!("portloc: cannot listen: {e}");
+                eprintln!("portloc: cannot start: {e}");
                 return ExitCode::from(1);
             }
         };
@@ -229,6 +249,24 @@ fn main() -> ExitCode {
                 ExitCode::from(2)
             }
         },
+        Cmd::Keygen { scope, name } => {
+            let scope: portloc::auth::Scope = match scope.parse() {
+                Ok(s) => s,
+                Err(e) => {
+                    eprintln!("portloc: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            if name.split_whitespace().count() != 1 {
+                eprintln!("portloc: --name must be one word");
+                return ExitCode::from(2);
+            }
+            let (token, line) = portloc::auth::keygen(scope, &name);
+            println!("key:  {token}");
+            println!("line: {line}");
+            eprintln!("Give the key to the client (Authorization: Bearer <key>); add the line to the key file. The key is not stored anywhere.");
+            ExitCode::SUCCESS
+        }
         Cmd::Openapi => {
             use utoipa::OpenApi;
             println!(

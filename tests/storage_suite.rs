@@ -14,7 +14,7 @@ use portloc::jobs::{
 };
 use portloc::storage::{
     sha256_hex, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, Idempotency, JobStatus,
-    ManualClock, NewCapture, NewJob, PgStorage, RetentionPolicy, SqliteStorage, Storage,
+    ManualClock, NewCapture, NewJob, NewResult, PgStorage, RetentionPolicy, SqliteStorage, Storage,
     StorageError, StorageOptions,
 };
 use serde_json::{json, Value};
@@ -236,6 +236,11 @@ suite!(
     list_jobs_pages_and_filters,
     callback_bookkeeping,
     retention_keeps_referenced_captures,
+    result_round_trip,
+    result_rejects_bad_input,
+    result_pagination_and_since,
+    results_are_pruned_by_age,
+    result_outlives_its_capture_and_job,
     concurrent_claimers_get_disjoint_jobs,
     runner_runs_fuses_and_scores,
     runner_retries_then_fails,
@@ -872,6 +877,7 @@ async fn idempotency_keys_are_kept_a_day(h: &Harness) {
         finished_jobs: Duration::from_secs(365 * 86400),
         captures: Duration::from_secs(365 * 86400),
         idempotency_keys: Duration::from_secs(3600),
+        results: Duration::from_secs(365 * 86400),
     };
     h.clock.advance(Duration::from_secs(23 * 3600));
     assert_eq!(
@@ -1187,6 +1193,7 @@ async fn retention_keeps_referenced_captures(h: &Harness) {
         finished_jobs: day,
         captures: 7 * day,
         idempotency_keys: day,
+        results: 365 * day,
     };
     let queued_ref = put(h, b"queued").await;
     let running_ref = put(h, b"running").await;
@@ -1276,6 +1283,414 @@ async fn concurrent_claimers_get_disjoint_jobs(h: &Harness) {
     assert_eq!(unique, all);
     let depth = h.storage.queue_depth().await.unwrap();
     assert_eq!((depth.queued, depth.running), (0, 100));
+}
+
+// ---------------------------------------------------------------------------
+// Results
+
+fn located(capture_id: Option<&str>, scan: Option<&[u8]>) -> NewResult {
+    NewResult {
+        source: "locate".into(),
+        job_id: None,
+        position_label: None,
+        capture_id: capture_id.map(Into::into),
+        request: json!({"method": "fit", "tolerance_mm": 5.0}),
+        scan: scan.map(<[u8]>::to_vec),
+        outcome: "found".into(),
+        response: json!({"centre_mm": {"x": 1.5, "y": -2.25, "z": 300.0}, "confidence": 0.93}),
+        confidence: Some(0.93),
+        engine_us: Some(12_345),
+        total_us: Some(20_001),
+    }
+}
+
+async fn put_result(h: &Harness, r: NewResult) -> String {
+    h.storage.put_result(r).await.expect("put_result").id
+}
+
+async fn result_round_trip(h: &Harness) {
+    // A direct locate with an inline scan kept.
+    let scan = br#"{"sensor":{"x_mm":0,"y_mm":0,"yaw_deg":90},"layers":[]}"#;
+    let with_scan = located(None, Some(scan));
+    let meta = h.storage.put_result(with_scan.clone()).await.unwrap();
+    assert!(
+        meta.id.starts_with("res_")
+            && meta.id.len() == 36
+            && meta.id[4..].bytes().all(|b| b.is_ascii_hexdigit()),
+        "{}",
+        meta.id
+    );
+    assert_eq!(meta.created_at, h.now());
+    assert_eq!(
+        (
+            meta.source.as_str(),
+            meta.outcome.as_str(),
+            meta.confidence,
+            meta.engine_us,
+            meta.total_us
+        ),
+        ("locate", "found", Some(0.93), Some(12_345), Some(20_001))
+    );
+    assert!(meta.job_id.is_none() && meta.position_label.is_none() && meta.capture_id.is_none());
+    let got = h
+        .storage
+        .get_result(&meta.id)
+        .await
+        .unwrap()
+        .expect("stored");
+    assert_eq!(got.meta, meta);
+    assert_eq!(got.request, with_scan.request);
+    assert_eq!(got.response, with_scan.response);
+    assert_eq!(got.scan.as_deref(), Some(&scan[..]));
+
+    // A job position's not-found, from a stored capture, no scan copy, no timings.
+    let capture = put(h, b"{}").await;
+    h.clock.advance(SECOND);
+    let job_result = NewResult {
+        source: "job".into(),
+        job_id: Some("job_0123456789abcdef0123456789abcdef".into()),
+        position_label: Some("y+50".into()),
+        outcome: "not_found".into(),
+        response: json!({"type": "/problems/port-not-found", "status": 422}),
+        confidence: None,
+        engine_us: None,
+        total_us: None,
+        ..located(Some(&capture), None)
+    };
+    let meta2 = h.storage.put_result(job_result.clone()).await.unwrap();
+    assert_ne!(meta2.id, meta.id);
+    let got = h
+        .storage
+        .get_result(&meta2.id)
+        .await
+        .unwrap()
+        .expect("stored");
+    assert_eq!(got.meta, meta2);
+    assert_eq!(got.meta.created_at, h.now());
+    assert_eq!(got.meta.job_id, job_result.job_id);
+    assert_eq!(got.meta.position_label.as_deref(), Some("y+50"));
+    assert_eq!(got.meta.capture_id.as_deref(), Some(capture.as_str()));
+    assert_eq!(
+        (got.meta.confidence, got.meta.engine_us, got.meta.total_us),
+        (None, None, None)
+    );
+    assert!(got.scan.is_none());
+    assert_eq!(got.response, job_result.response);
+
+    // An empty scan copy is still a copy; an error outcome reads back too.
+    let empty = h
+        .storage
+        .put_result(located(None, Some(b"")))
+        .await
+        .unwrap();
+    assert_eq!(
+        h.storage.get_result(&empty.id).await.unwrap().unwrap().scan,
+        Some(Vec::new())
+    );
+    let error = h
+        .storage
+        .put_result(NewResult {
+            outcome: "error".into(),
+            confidence: None,
+            ..located(None, None)
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        h.storage
+            .get_result(&error.id)
+            .await
+            .unwrap()
+            .unwrap()
+            .meta
+            .outcome,
+        "error"
+    );
+
+    for unknown in [
+        "res_00000000000000000000000000000000",
+        "../../etc/passwd",
+        "",
+        &capture,
+    ] {
+        assert!(
+            h.storage.get_result(unknown).await.unwrap().is_none(),
+            "{unknown}"
+        );
+    }
+}
+
+async fn result_rejects_bad_input(h: &Harness) {
+    let bad = [
+        NewResult {
+            source: "cli".into(),
+            ..located(None, None)
+        },
+        NewResult {
+            outcome: "maybe".into(),
+            ..located(None, None)
+        },
+        NewResult {
+            source: "job".into(),
+            ..located(None, None)
+        },
+        NewResult {
+            job_id: Some("job_x".into()),
+            ..located(None, None)
+        },
+        NewResult {
+            confidence: Some(f64::NAN),
+            ..located(None, None)
+        },
+        NewResult {
+            confidence: Some(f64::INFINITY),
+            ..located(None, None)
+        },
+        NewResult {
+            engine_us: Some(u64::MAX),
+            ..located(None, None)
+        },
+        NewResult {
+            total_us: Some(1 << 63),
+            ..located(None, None)
+        },
+    ];
+    for r in bad {
+        assert!(
+            matches!(
+                h.storage.put_result(r.clone()).await,
+                Err(StorageError::InvalidArgument(_))
+            ),
+            "{r:?}"
+        );
+    }
+    let page = h.storage.list_results(None, 10, None).await.unwrap();
+    assert!(
+        page.items.is_empty() && page.next_cursor.is_none(),
+        "nothing was written"
+    );
+}
+
+async fn result_pagination_and_since(h: &Harness) {
+    let t0 = h.now();
+    let mut ids = Vec::new();
+    for i in 0..7u64 {
+        // The first three share one creation time: the id breaks the tie.
+        if i >= 3 {
+            h.clock.advance(SECOND);
+        }
+        ids.push(
+            put_result(
+                h,
+                NewResult {
+                    total_us: Some(i),
+                    ..located(None, None)
+                },
+            )
+            .await,
+        );
+    }
+    let mut expected: Vec<(i128, String)> = Vec::new();
+    for id in &ids {
+        let m = h.storage.get_result(id).await.unwrap().unwrap().meta;
+        expected.push((m.created_at.unix_timestamp_nanos(), m.id));
+    }
+    expected.sort_by(|a, b| b.cmp(a));
+    let expected: Vec<String> = expected.into_iter().map(|e| e.1).collect();
+    assert_eq!(
+        expected[..4],
+        [&ids[6], &ids[5], &ids[4], &ids[3]].map(String::clone)
+    );
+
+    let walk = |since: Option<time::OffsetDateTime>, limit: u32| async move {
+        let mut seen = Vec::new();
+        let mut cursor: Option<String> = None;
+        let mut pages = 0;
+        loop {
+            let page = h
+                .storage
+                .list_results(cursor.as_deref(), limit, since)
+                .await
+                .unwrap();
+            pages += 1;
+            assert!(page.items.len() <= limit as usize);
+            seen.extend(page.items.into_iter().map(|m| m.id));
+            match page.next_cursor {
+                Some(c) => cursor = Some(c),
+                None => break,
+            }
+        }
+        (seen, pages)
+    };
+    let (seen, pages) = walk(None, 3).await;
+    assert_eq!(pages, 3);
+    assert_eq!(seen, expected, "newest first, every result once");
+    assert_eq!(walk(None, 1).await, (expected.clone(), 7));
+
+    // since is inclusive: t0 + 2 s keeps the results made at +2, +3 and +4 s.
+    let since = t0 + 2 * SECOND;
+    let (seen, pages) = walk(Some(since), 2).await;
+    assert_eq!(seen, expected[..3].to_vec());
+    assert_eq!(pages, 2);
+    assert_eq!(walk(Some(t0), 1000).await, (expected.clone(), 1));
+    assert_eq!(walk(Some(t0 - SECOND), 1000).await.0, expected);
+    assert!(walk(Some(h.now() + time::Duration::microseconds(1)), 5)
+        .await
+        .0
+        .is_empty());
+    assert_eq!(walk(Some(h.now()), 5).await.0, expected[..1].to_vec());
+
+    // A list gives the metadata as stored.
+    let all = h.storage.list_results(None, 1000, None).await.unwrap();
+    assert_eq!(all.items.len(), 7);
+    assert!(all.next_cursor.is_none());
+    for m in &all.items {
+        assert_eq!(h.storage.get_result(&m.id).await.unwrap().unwrap().meta, *m);
+    }
+
+    for bad in ["nonsense", "00", ""] {
+        assert!(
+            matches!(
+                h.storage.list_results(Some(bad), 3, None).await,
+                Err(StorageError::InvalidCursor)
+            ),
+            "{bad:?}"
+        );
+    }
+    // Another list's cursor is not a results cursor.
+    put(h, b"a").await;
+    put(h, b"b").await;
+    let captures_cursor = h
+        .storage
+        .list_captures(None, 1)
+        .await
+        .unwrap()
+        .next_cursor
+        .unwrap();
+    assert!(matches!(
+        h.storage
+            .list_results(Some(&captures_cursor), 3, None)
+            .await,
+        Err(StorageError::InvalidCursor)
+    ));
+    for limit in [0, 1001] {
+        assert!(matches!(
+            h.storage.list_results(None, limit, None).await,
+            Err(StorageError::InvalidArgument(_))
+        ));
+    }
+}
+
+async fn results_are_pruned_by_age(h: &Harness) {
+    let day = Duration::from_secs(86400);
+    let policy = RetentionPolicy {
+        finished_jobs: 365 * day,
+        captures: 365 * day,
+        idempotency_keys: day,
+        results: 7 * day,
+    };
+    let old = put_result(h, located(None, Some(b"{}"))).await;
+    let old_job = put_result(
+        h,
+        NewResult {
+            source: "job".into(),
+            job_id: Some("job_0123456789abcdef0123456789abcdef".into()),
+            position_label: Some("front".into()),
+            ..located(None, None)
+        },
+    )
+    .await;
+    h.clock.advance(5 * day);
+    let middle = put_result(h, located(None, None)).await;
+    h.clock.advance(2 * day);
+    // The first two are now exactly 7 days old: not older than the retention.
+    assert_eq!(h.storage.prune(policy).await.unwrap().results, 0);
+    h.clock.advance(SECOND);
+    let young = put_result(h, located(None, None)).await;
+    let stats = h.storage.prune(policy).await.unwrap();
+    assert_eq!(stats.results, 2, "{stats:?}");
+    assert_eq!((stats.jobs, stats.captures), (0, 0), "{stats:?}");
+    for gone in [&old, &old_job] {
+        assert!(h.storage.get_result(gone).await.unwrap().is_none());
+    }
+    let listed: Vec<String> = h
+        .storage
+        .list_results(None, 10, None)
+        .await
+        .unwrap()
+        .items
+        .into_iter()
+        .map(|m| m.id)
+        .collect();
+    assert_eq!(listed, vec![young.clone(), middle.clone()]);
+    assert_eq!(h.storage.prune(policy).await.unwrap().results, 0);
+    h.clock.advance(6 * day);
+    assert_eq!(h.storage.prune(policy).await.unwrap().results, 1);
+    assert!(h.storage.get_result(&middle).await.unwrap().is_none());
+    assert!(h.storage.get_result(&young).await.unwrap().is_some());
+}
+
+async fn result_outlives_its_capture_and_job(h: &Harness) {
+    let day = Duration::from_secs(86400);
+    // Deleting a capture a result refers to is not blocked by the result.
+    let capture = put(h, b"{\"scan\":1}").await;
+    let direct = put_result(h, located(Some(&capture), None)).await;
+    assert_eq!(
+        h.storage.delete_capture(&capture).await.unwrap(),
+        CaptureDeletion::Deleted
+    );
+    let got = h.storage.get_result(&direct).await.unwrap().expect("kept");
+    assert_eq!(got.meta.capture_id.as_deref(), Some(capture.as_str()));
+
+    // Neither does a result keep its job's capture, nor the job, from pruning.
+    let pruned_capture = put(h, b"{\"scan\":2}").await;
+    let job_id = enqueue(h, request(&[&pruned_capture])).await;
+    let c = h.storage.claim("w", LEASE).await.unwrap().unwrap();
+    let in_job = put_result(
+        h,
+        NewResult {
+            source: "job".into(),
+            job_id: Some(job_id.clone()),
+            position_label: Some("p0".into()),
+            ..located(Some(&pruned_capture), None)
+        },
+    )
+    .await;
+    assert!(h
+        .storage
+        .complete(&job_id, &c.lease_token, &json!({}), JobStatus::Succeeded)
+        .await
+        .unwrap());
+    h.clock.advance(10 * day);
+    let stats = h
+        .storage
+        .prune(RetentionPolicy {
+            finished_jobs: day,
+            captures: day,
+            idempotency_keys: day,
+            results: 30 * day,
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        (stats.jobs, stats.captures, stats.results),
+        (1, 1, 0),
+        "{stats:?}"
+    );
+    assert!(h.storage.get_job(&job_id).await.unwrap().is_none());
+    assert!(h
+        .storage
+        .get_capture_meta(&pruned_capture)
+        .await
+        .unwrap()
+        .is_none());
+    let got = h.storage.get_result(&in_job).await.unwrap().expect("kept");
+    assert_eq!(got.meta.job_id.as_deref(), Some(job_id.as_str()));
+    assert_eq!(
+        got.meta.capture_id.as_deref(),
+        Some(pruned_capture.as_str())
+    );
+    assert!(h.storage.get_result(&direct).await.unwrap().is_some());
 }
 
 // ---------------------------------------------------------------------------

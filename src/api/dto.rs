@@ -293,6 +293,15 @@ pub struct LocateResponse {
     pub diagnostics: DiagnosticsDto,
 }
 
+impl LocateResponse {
+    pub fn method_str(&self) -> &'static str {
+        match self.method {
+            MethodDto::Fit => "fit",
+            MethodDto::Paper => "paper",
+        }
+    }
+}
+
 impl From<AngleDirectionDto> for engine::AngleDirection {
     fn from(d: AngleDirectionDto) -> Self {
         match d {

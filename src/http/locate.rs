@@ -78,8 +78,20 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
 )]
 pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Body) -> Response {
     match run(state, headers, body).await {
-        Ok(r) => Json(r).into_response(),
-        Err(p) => ProblemResponse(p).into_response(),
+        Ok(r) => {
+            metrics::counter!("portloc_locate_outcomes_total", "outcome" => "found", "method" => r.method_str()).increment(1);
+            metrics::histogram!("portloc_locate_confidence").record(r.confidence);
+            Json(r).into_response()
+        }
+        Err(p) => {
+            let outcome = if p.kind() == Some(Kind::PortNotFound) {
+                "not_found"
+            } else {
+                "error"
+            };
+            metrics::counter!("portloc_locate_outcomes_total", "outcome" => outcome, "method" => "-").increment(1);
+            ProblemResponse(p).into_response()
+        }
     }
 }
 

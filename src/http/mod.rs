@@ -39,6 +39,8 @@ pub struct AppState {
     pub storage: Arc<dyn Storage>,
     pub job_waker: JobWaker,
     pub job_stats: Arc<JobStats>,
+    /// API keys; `None` means auth is off (loopback, or explicitly allowed).
+    pub keys: Option<Arc<crate::auth::KeyStore>>,
 }
 
 #[derive(Clone, Default)]
@@ -71,6 +73,8 @@ pub enum StartError {
     Storage(#[from] crate::storage::StorageError),
     #[error("jobs: {0}")]
     Jobs(#[from] crate::jobs::RunnerError),
+    #[error("api keys: {0}")]
+    Auth(String),
 }
 
 /// Opens the configured storage: PostgreSQL when a URL is given, else SQLite in the data dir.
@@ -97,6 +101,13 @@ impl Application {
         listener: TcpListener,
         storage: Arc<dyn Storage>,
     ) -> Result<Application, StartError> {
+        prometheus(); // install the recorder before the first request
+        let keys = match &config.auth.api_keys_file {
+            Some(p) => Some(Arc::new(
+                crate::auth::KeyStore::load(p).map_err(StartError::Auth)?,
+            )),
+            None => None,
+        };
         let stop_jobs = CancellationToken::new();
         let j = &config.jobs;
         let runner_cfg = JobRunnerConfig {
@@ -124,6 +135,7 @@ impl Application {
             storage: storage.clone(),
             job_waker: runner.waker(),
             job_stats: runner.stats(),
+            keys,
         };
         Ok(Application {
             listener,
@@ -175,6 +187,7 @@ fn spawn_pruner(storage: Arc<dyn Storage>, r: crate::config::Retention, stop: Ca
                 finished_jobs: r.finished_jobs,
                 captures: r.captures,
                 idempotency_keys: r.idempotency_keys,
+                results: r.results,
             };
             match storage.prune(policy).await {
                 Ok(stats) => tracing::info!(?stats, "pruned"),
@@ -182,6 +195,137 @@ fn spawn_pruner(storage: Arc<dyn Storage>, r: crate::config::Retention, stop: Ca
             }
         }
     });
+}
+
+/// Routes that answer without a key.
+fn is_open(path: &str, http: &crate::config::Http) -> bool {
+    path == "/healthz"
+        || path == "/readyz"
+        || path.starts_with("/problems/")
+        || (http.open_docs
+            && (path == "/openapi.json" || path == "/docs" || path.starts_with("/docs/")))
+        || (http.open_metrics && path == "/metrics")
+}
+
+/// Bearer API keys: `read` for GET and HEAD, `write` for the rest.
+async fn auth_mw(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let Some(keys) = &state.keys else {
+        return next.run(req).await;
+    };
+    if is_open(req.uri().path(), &state.config.http) || req.method() == axum::http::Method::OPTIONS
+    {
+        return next.run(req).await;
+    }
+    let token = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| {
+            v.strip_prefix("Bearer ")
+                .or_else(|| v.strip_prefix("bearer "))
+        })
+        .map(str::trim);
+    let Some((scope, _name)) = token.and_then(|t| keys.check(t)) else {
+        let mut r = ProblemResponse(Problem::new(
+            Kind::Unauthorized,
+            "send Authorization: Bearer <key>",
+        ))
+        .into_response();
+        r.headers_mut()
+            .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        return r;
+    };
+    let needs = if matches!(
+        *req.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD
+    ) {
+        crate::auth::Scope::Read
+    } else {
+        crate::auth::Scope::Write
+    };
+    if scope < needs {
+        return ProblemResponse(Problem::new(
+            Kind::Forbidden,
+            "this key has the read scope; this request needs write",
+        ))
+        .into_response();
+    }
+    next.run(req).await
+}
+
+/// The process-wide Prometheus recorder.
+pub fn prometheus() -> &'static metrics_exporter_prometheus::PrometheusHandle {
+    static H: std::sync::OnceLock<metrics_exporter_prometheus::PrometheusHandle> =
+        std::sync::OnceLock::new();
+    H.get_or_init(|| {
+        let b = metrics_exporter_prometheus::PrometheusBuilder::new()
+            .set_buckets_for_metric(
+                metrics_exporter_prometheus::Matcher::Suffix("_seconds".into()),
+                &[
+                    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+                ],
+            )
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    metrics_exporter_prometheus::Matcher::Full("portloc_locate_confidence".into()),
+                    &[0.1, 0.5, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0],
+                )
+            })
+            .expect("static buckets");
+        let recorder = b.build_recorder();
+        let handle = recorder.handle();
+        // a second install in one process (tests) keeps the first recorder
+        let _ = metrics::set_global_recorder(recorder);
+        handle
+    })
+}
+
+/// Request count and latency per route and status.
+async fn metrics_mw(req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map(|m| m.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let t = std::time::Instant::now();
+    let resp = next.run(req).await;
+    let status = resp.status().as_u16().to_string();
+    metrics::counter!("portloc_http_requests_total", "route" => route.clone(), "method" => method.clone(), "status" => status.clone()).increment(1);
+    metrics::histogram!("portloc_http_request_duration_seconds", "route" => route, "method" => method, "status" => status)
+        .record(t.elapsed().as_secs_f64());
+    resp
+}
+
+#[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]
+async fn metrics_handler(State(state): State<AppState>) -> Response {
+    if !state.config.http.metrics {
+        return ProblemResponse(Problem::new(
+            Kind::NotFound,
+            "metrics are off in this configuration",
+        ))
+        .into_response();
+    }
+    let s = state.job_stats.snapshot();
+    metrics::gauge!("portloc_jobs_running").set(s.running as f64);
+    metrics::counter!("portloc_jobs_retries_total").absolute(s.retries);
+    metrics::counter!("portloc_jobs_rescues_total").absolute(s.rescues);
+    metrics::counter!("portloc_jobs_callback_failures_total").absolute(s.callback_failures);
+    metrics::counter!("portloc_jobs_succeeded_total").absolute(s.succeeded);
+    metrics::counter!("portloc_jobs_failed_total").absolute(s.failed);
+    if let Ok(Ok(d)) = tokio::time::timeout(
+        std::time::Duration::from_secs(2),
+        state.storage.queue_depth(),
+    )
+    .await
+    {
+        metrics::gauge!("portloc_jobs_queued").set(d.queued as f64);
+    }
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        prometheus().render(),
+    )
+        .into_response()
 }
 
 async fn timeout_mw(State(state): State<AppState>, req: Request, next: Next) -> Response {
@@ -246,6 +390,7 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/problems/{slug}", get(problem_doc))
         .route("/openapi.json", get(openapi_json))
+        .route("/metrics", get(metrics_handler))
         .method_not_allowed_fallback(|| async {
             ProblemResponse(Problem::new(
                 Kind::MethodNotAllowed,
@@ -254,11 +399,16 @@ pub fn router(state: AppState) -> Router {
         })
         .fallback(|| async { ProblemResponse(Problem::new(Kind::NotFound, "no such route")) })
         .layer(middleware::from_fn_with_state(state.clone(), timeout_mw))
+        .route_layer(middleware::from_fn(metrics_mw))
         .with_state(state.clone());
-    let docs: Router = utoipa_swagger_ui::SwaggerUi::new("/docs")
-        .url("/docs/openapi.json", openapi::ApiDoc::openapi())
-        .into();
-    let mut app = api.merge(docs);
+    let mut app = api;
+    if state.config.http.docs {
+        let docs: Router = utoipa_swagger_ui::SwaggerUi::new("/docs")
+            .url("/docs/openapi.json", openapi::ApiDoc::openapi())
+            .into();
+        app = app.merge(docs);
+    }
+    app = app.layer(middleware::from_fn_with_state(state.clone(), auth_mw));
     if !state.config.cors_origins.is_empty() {
         let origins: Vec<HeaderValue> = state
             .config
@@ -294,12 +444,12 @@ pub fn router(state: AppState) -> Router {
         .layer(SetRequestIdLayer::x_request_id(MakeId))
 }
 
-#[utoipa::path(get, path = "/healthz", tag = "ops", responses((status = 200, description = "The process is alive", body = String)))]
+#[utoipa::path(get, path = "/healthz", tag = "ops", security(()), responses((status = 200, description = "The process is alive", body = String)))]
 async fn healthz() -> &'static str {
     "ok"
 }
 
-#[utoipa::path(get, path = "/readyz", tag = "ops", responses(
+#[utoipa::path(get, path = "/readyz", tag = "ops", security(()), responses(
     (status = 200, description = "Ready: storage and workers up", body = serde_json::Value),
     (status = 503, description = "Not ready; locate with an inline scan may still work", body = serde_json::Value)))]
 async fn readyz(State(state): State<AppState>) -> Response {
@@ -363,7 +513,7 @@ async fn info(State(state): State<AppState>) -> Json<Info> {
     })
 }
 
-#[utoipa::path(get, path = "/problems/{slug}", tag = "ops", params(("slug" = String, Path, description = "A problem type's slug")),
+#[utoipa::path(get, path = "/problems/{slug}", tag = "ops", security(()), params(("slug" = String, Path, description = "A problem type's slug")),
     responses((status = 200, description = "What a problem type means", body = serde_json::Value),
               (status = 404, description = "No such problem type", body = Problem, content_type = "application/problem+json")))]
 async fn problem_doc(Path(slug): Path<String>) -> Response {

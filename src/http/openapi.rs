@@ -7,12 +7,33 @@ use utoipa::OpenApi;
 #[derive(OpenApi)]
 #[openapi(
     info(title = "portloc", description = "Locates a tanker's filling port from layered RPLIDAR scans. Millimetres and degrees everywhere; errors are RFC 9457 problem+json with a stable type /problems/<slug>."),
-    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json),
+    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
         Point3, EdgePointDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
         Problem, FieldError, super::Info, super::InfoLimits, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, super::store::JobAccepted
     )),
+    modifiers(&SecurityAddon),
     tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "ops", description = "Health, readiness, info, docs"))
 )]
 pub struct ApiDoc;
+
+/// Bearer API keys on every route but the open ones (which say `security: []`).
+struct SecurityAddon;
+
+impl utoipa::Modify for SecurityAddon {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{
+            HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme,
+        };
+        let components = api.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).description(Some("An API key from `portloc keygen`: read scope for GETs, write for the rest. Required when the service binds to a non-loopback address.")).build()),
+        );
+        api.security = Some(vec![SecurityRequirement::new(
+            "bearer",
+            Vec::<String>::new(),
+        )]);
+    }
+}

@@ -355,7 +355,7 @@ fn wall_panel(
         });
     zlo = zlo.max(cz - limit);
     zhi = zhi.min(cz + limit);
-    if !(zlo <= zhi) {
+    if zlo.partial_cmp(&zhi).is_none_or(|o| o.is_gt()) {
         zlo = cz;
         zhi = cz;
     }

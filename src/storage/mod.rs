@@ -1,4 +1,5 @@
-//! Durable storage: captures, the job queue and idempotency keys.
+//! Durable storage: captures, the job queue, idempotency keys and the
+//! recorded results of every locate.
 //!
 //! One object-safe trait, [`Storage`], with two implementations:
 //! [`SqliteStorage`] (the embedded default: one file in a data directory, WAL,
@@ -12,8 +13,8 @@
 //! - times are stored as microseconds since the Unix epoch (UTC) and every
 //!   time written comes from the storage's [`Clock`];
 //! - JSON documents (job requests, results, errors) are stored as text;
-//! - ids are opaque: a prefix and 128 random bits in hex (`cap_…`, `job_…`);
-//!   no filesystem path is ever derived from any of them;
+//! - ids are opaque: a prefix and 128 random bits in hex (`cap_…`, `job_…`,
+//!   `res_…`); no filesystem path is ever derived from any of them;
 //! - list cursors are opaque strings encoding `(created_at, id)`.
 
 mod clock;
@@ -42,6 +43,12 @@ pub const MIN_IDEMPOTENCY_RETENTION: Duration = Duration::from_secs(24 * 3600);
 pub const IDEMPOTENCY_RESERVATION_TIMEOUT: Duration = Duration::from_secs(60);
 /// Longest accepted idempotency key, in bytes.
 pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
+/// How long results are kept unless configured otherwise (90 days).
+pub const DEFAULT_RESULT_RETENTION: Duration = Duration::from_secs(90 * 24 * 3600);
+/// The accepted [`NewResult::source`] values.
+pub const RESULT_SOURCES: [&str; 2] = ["locate", "job"];
+/// The accepted [`NewResult::outcome`] values.
+pub const RESULT_OUTCOMES: [&str; 3] = ["found", "not_found", "error"];
 
 /// Everything that can go wrong in the storage layer.
 #[derive(Debug, thiserror::Error)]
@@ -328,6 +335,20 @@ pub struct RetentionPolicy {
     /// Idempotency keys, by creation time; never less than 24 h
     /// ([`MIN_IDEMPOTENCY_RETENTION`]) whatever is asked.
     pub idempotency_keys: Duration,
+    /// Results, by creation time (whatever their job or capture).
+    pub results: Duration,
+}
+
+impl Default for RetentionPolicy {
+    /// 30 days for jobs and captures, 90 for results, 24 h for idempotency keys.
+    fn default() -> Self {
+        RetentionPolicy {
+            finished_jobs: Duration::from_secs(30 * 24 * 3600),
+            captures: Duration::from_secs(30 * 24 * 3600),
+            idempotency_keys: MIN_IDEMPOTENCY_RETENTION,
+            results: DEFAULT_RESULT_RETENTION,
+        }
+    }
 }
 
 /// What a prune removed.
@@ -336,6 +357,64 @@ pub struct PruneStats {
     pub jobs: u64,
     pub captures: u64,
     pub idempotency_keys: u64,
+    pub results: u64,
+}
+
+/// A result to record: one locate, direct (`source` `"locate"`) or one
+/// position of a job (`source` `"job"`, with its `job_id`).
+///
+/// The storage keeps `capture_id` and `job_id` as plain text: a result never
+/// keeps a capture or a job from being deleted or pruned, and it still reads
+/// back after they are gone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewResult {
+    /// `"locate"` or `"job"` ([`RESULT_SOURCES`]).
+    pub source: String,
+    /// Required when `source` is `"job"`, absent when it is `"locate"`.
+    pub job_id: Option<String>,
+    /// The job position's label.
+    pub position_label: Option<String>,
+    /// The stored capture located, if it was one.
+    pub capture_id: Option<String>,
+    /// The request parameters, without the scan.
+    pub request: serde_json::Value,
+    /// A stored copy of the inline scan JSON (optional by configuration); opaque to the storage.
+    pub scan: Option<Vec<u8>>,
+    /// `"found"`, `"not_found"` or `"error"` ([`RESULT_OUTCOMES`]).
+    pub outcome: String,
+    /// The locate 200 body, or the problem.
+    pub response: serde_json::Value,
+    /// Finite when given.
+    pub confidence: Option<f64>,
+    /// Time spent in the engine, microseconds.
+    pub engine_us: Option<u64>,
+    /// Time of the whole locate, microseconds.
+    pub total_us: Option<u64>,
+}
+
+/// A stored result's metadata (what lists return).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResultMeta {
+    pub id: String,
+    #[serde(with = "time::serde::rfc3339")]
+    pub created_at: OffsetDateTime,
+    pub source: String,
+    pub job_id: Option<String>,
+    pub position_label: Option<String>,
+    pub capture_id: Option<String>,
+    pub outcome: String,
+    pub confidence: Option<f64>,
+    pub engine_us: Option<u64>,
+    pub total_us: Option<u64>,
+}
+
+/// A stored result with its documents.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredResult {
+    pub meta: ResultMeta,
+    pub request: serde_json::Value,
+    pub scan: Option<Vec<u8>>,
+    pub response: serde_json::Value,
 }
 
 /// Pool and clock settings shared by both backends.
@@ -394,6 +473,19 @@ pub trait Storage: Send + Sync + 'static {
     /// Deletes a capture unless a queued or running job refers to it.
     async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion>;
 
+    /// Records a result in one statement (it exists whole or not at all),
+    /// with a new `res_…` id and the clock's time.
+    async fn put_result(&self, result: NewResult) -> Result<ResultMeta>;
+    async fn get_result(&self, id: &str) -> Result<Option<StoredResult>>;
+    /// Newest first; `limit` in 1..=1000; with `since`, only results created
+    /// at or after it (pass the same `since` with the cursor).
+    async fn list_results(
+        &self,
+        cursor: Option<&str>,
+        limit: u32,
+        since: Option<OffsetDateTime>,
+    ) -> Result<Page<ResultMeta>>;
+
     /// Enqueues a job (see [`NewJob`] and the idempotency rules on
     /// [`StorageError::IdempotencyMismatch`] and [`StorageError::IdempotencyInFlight`]).
     async fn enqueue(&self, job: NewJob) -> Result<Enqueued>;
@@ -449,6 +541,7 @@ pub trait Storage: Send + Sync + 'static {
 
     /// Deletes what is older than the policy allows (see [`RetentionPolicy`]);
     /// a capture that a queued or running job refers to is never deleted.
+    /// Results are pruned by age alone, and never keep a capture or a job.
     async fn prune(&self, policy: RetentionPolicy) -> Result<PruneStats>;
 }
 
@@ -635,6 +728,110 @@ pub(crate) fn verified_capture(meta: CaptureMeta, body: Vec<u8>) -> Result<Captu
         )));
     }
     Ok(Capture { meta, body })
+}
+
+/// A result validated and converted for its INSERT.
+pub(crate) struct ResultInsert {
+    pub meta: ResultMeta,
+    pub engine_us: Option<i64>,
+    pub total_us: Option<i64>,
+    pub request: String,
+    pub scan: Option<Vec<u8>>,
+    pub response: String,
+}
+
+/// Checks a new result and gives it its id and creation time.
+pub(crate) fn prepare_result(r: NewResult, now_us: i64) -> Result<ResultInsert> {
+    let bad = |m: String| Err(StorageError::InvalidArgument(m));
+    if !RESULT_SOURCES.contains(&r.source.as_str()) {
+        return bad(format!("unknown result source {:?}", r.source));
+    }
+    if !RESULT_OUTCOMES.contains(&r.outcome.as_str()) {
+        return bad(format!("unknown result outcome {:?}", r.outcome));
+    }
+    match (r.source.as_str(), &r.job_id) {
+        ("job", None) => return bad("a job's result needs its job_id".into()),
+        ("locate", Some(_)) => return bad("a direct locate's result has no job_id".into()),
+        _ => {}
+    }
+    if r.confidence.is_some_and(|c| !c.is_finite()) {
+        return bad("confidence must be finite".into());
+    }
+    let as_i64 = |what: &str, v: Option<u64>| {
+        v.map(|v| {
+            i64::try_from(v)
+                .map_err(|_| StorageError::InvalidArgument(format!("{what} is too large")))
+        })
+        .transpose()
+    };
+    let engine_us = as_i64("engine_us", r.engine_us)?;
+    let total_us = as_i64("total_us", r.total_us)?;
+    Ok(ResultInsert {
+        meta: ResultMeta {
+            id: new_id("res_"),
+            created_at: from_us(now_us)?,
+            source: r.source,
+            job_id: r.job_id,
+            position_label: r.position_label,
+            capture_id: r.capture_id,
+            outcome: r.outcome,
+            confidence: r.confidence,
+            engine_us: r.engine_us,
+            total_us: r.total_us,
+        },
+        engine_us,
+        total_us,
+        request: r.request.to_string(),
+        scan: r.scan,
+        response: r.response.to_string(),
+    })
+}
+
+/// A result metadata row as stored.
+pub(crate) struct ResultRow {
+    pub id: String,
+    pub created_at_us: i64,
+    pub source: String,
+    pub job_id: Option<String>,
+    pub position_label: Option<String>,
+    pub capture_id: Option<String>,
+    pub outcome: String,
+    pub confidence: Option<f64>,
+    pub engine_us: Option<i64>,
+    pub total_us: Option<i64>,
+}
+
+impl ResultRow {
+    pub(crate) fn into_meta(self) -> Result<ResultMeta> {
+        let opt_u64 = |what: &str, v: Option<i64>| v.map(|v| to_u64(what, v)).transpose();
+        Ok(ResultMeta {
+            created_at: from_us(self.created_at_us)?,
+            engine_us: opt_u64("engine_us", self.engine_us)?,
+            total_us: opt_u64("total_us", self.total_us)?,
+            id: self.id,
+            source: self.source,
+            job_id: self.job_id,
+            position_label: self.position_label,
+            capture_id: self.capture_id,
+            outcome: self.outcome,
+            confidence: self.confidence,
+        })
+    }
+}
+
+/// A whole result row: its metadata and its documents.
+pub(crate) fn stored_result(
+    row: ResultRow,
+    request: &str,
+    scan: Option<Vec<u8>>,
+    response: &str,
+) -> Result<StoredResult> {
+    Ok(StoredResult {
+        meta: row.into_meta()?,
+        request: parse_json("result request", request)?,
+        scan,
+        response: parse_json("result response", response)?,
+    })
 }
 
 /// A job row as stored.
@@ -865,6 +1062,63 @@ mod tests {
             vec!["cap_1".to_string(), "cap_2".to_string()]
         );
         assert!(referenced_capture_ids(&serde_json::json!({})).is_empty());
+    }
+
+    #[test]
+    fn results_are_checked_before_they_are_written() {
+        let ok = NewResult {
+            source: "job".into(),
+            job_id: Some("job_1".into()),
+            position_label: Some("front".into()),
+            capture_id: None,
+            request: serde_json::json!({"method": "fit"}),
+            scan: None,
+            outcome: "found".into(),
+            response: serde_json::json!({"radius_mm": 25.0}),
+            confidence: Some(0.5),
+            engine_us: Some(7),
+            total_us: Some(9),
+        };
+        let r = prepare_result(ok.clone(), 1_767_225_600_000_001).unwrap();
+        assert!(r.meta.id.starts_with("res_") && r.meta.id.len() == 36);
+        assert_eq!(to_us(r.meta.created_at), 1_767_225_600_000_001);
+        assert_eq!((r.engine_us, r.total_us), (Some(7), Some(9)));
+        assert_eq!(r.request, r#"{"method":"fit"}"#);
+        let rejected = [
+            NewResult {
+                source: "other".into(),
+                ..ok.clone()
+            },
+            NewResult {
+                outcome: "found ".into(),
+                ..ok.clone()
+            },
+            NewResult {
+                job_id: None,
+                ..ok.clone()
+            },
+            NewResult {
+                source: "locate".into(),
+                ..ok.clone()
+            },
+            NewResult {
+                confidence: Some(f64::NEG_INFINITY),
+                ..ok.clone()
+            },
+            NewResult {
+                total_us: Some(u64::MAX),
+                ..ok.clone()
+            },
+        ];
+        for r in rejected {
+            assert!(
+                matches!(
+                    prepare_result(r.clone(), 0),
+                    Err(StorageError::InvalidArgument(_))
+                ),
+                "{r:?}"
+            );
+        }
     }
 
     #[test]

@@ -7,17 +7,26 @@
 //! transaction-scoped advisory lock, keyed by the current schema, so they run
 //! one at a time across replicas.
 
-use super::sql::{self, capture_row, claim_set, claimable, job_columns, job_row, key_row};
+use super::sql::{
+    self, capture_row, claim_set, claimable, job_columns, job_row, key_row, result_row,
+};
 use super::*;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Postgres, Row, Transaction};
 
 /// The migrations, embedded at compile time.
-const MIGRATIONS: &[(i64, &str, &str)] = &[(
-    1,
-    "init",
-    include_str!("../../migrations/postgres/0001_init.sql"),
-)];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (
+        1,
+        "init",
+        include_str!("../../migrations/postgres/0001_init.sql"),
+    ),
+    (
+        2,
+        "results",
+        include_str!("../../migrations/postgres/0002_results.sql"),
+    ),
+];
 
 /// Serialises enqueue, capture deletion and pruning (per schema).
 const QUEUE_LOCK: &str =
@@ -96,7 +105,7 @@ impl PgStorage {
 
     async fn reserve_key(&self, idem: &Idempotency, now: i64) -> Result<Reservation> {
         let sha = idem.request_sha256.to_ascii_lowercase();
-        let token = new_id("res_");
+        let token = new_id("rsv_");
         // Two rounds at most: a first request that loses the race to insert
         // a new key finds the winner's row on the second.
         for _ in 0..2 {
@@ -349,6 +358,66 @@ impl Storage for PgStorage {
         Ok(CaptureDeletion::Deleted)
     }
 
+    async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
+        let r = prepare_result(result, self.now_us())?;
+        let m = &r.meta;
+        sqlx::query(sql::INSERT_RESULT)
+            .bind(&m.id)
+            .bind(to_us(m.created_at))
+            .bind(&m.source)
+            .bind(m.job_id.as_deref())
+            .bind(m.position_label.as_deref())
+            .bind(m.capture_id.as_deref())
+            .bind(&m.outcome)
+            .bind(m.confidence)
+            .bind(r.engine_us)
+            .bind(r.total_us)
+            .bind(&r.request)
+            .bind(r.scan)
+            .bind(&r.response)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.meta)
+    }
+
+    async fn get_result(&self, id: &str) -> Result<Option<StoredResult>> {
+        let Some(row) = sqlx::query(sql::GET_RESULT)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+        else {
+            return Ok(None);
+        };
+        let request: String = row.try_get("request")?;
+        let scan: Option<Vec<u8>> = row.try_get("scan")?;
+        let response: String = row.try_get("response")?;
+        stored_result(result_row(&row)?, &request, scan, &response).map(Some)
+    }
+
+    async fn list_results(
+        &self,
+        cursor: Option<&str>,
+        limit: u32,
+        since: Option<OffsetDateTime>,
+    ) -> Result<Page<ResultMeta>> {
+        let limit = check_limit(limit)?;
+        let cursor = cursor.map(|c| Cursor::decode(c, "res_")).transpose()?;
+        let rows = sqlx::query(sql::LIST_RESULTS)
+            .bind(cursor.as_ref().map(|c| c.created_us))
+            .bind(cursor.as_ref().map(|c| c.id.as_str()))
+            .bind(since.map(to_us))
+            .bind(limit + 1)
+            .fetch_all(&self.pool)
+            .await?;
+        let items = rows
+            .iter()
+            .map(|r| result_row(r)?.into_meta())
+            .collect::<Result<Vec<_>>>()?;
+        Ok(paginate(items, limit, |m| {
+            (to_us(m.created_at), m.id.as_str())
+        }))
+    }
+
     async fn enqueue(&self, job: NewJob) -> Result<Enqueued> {
         validate_new_job(&job)?;
         let now = self.now_us();
@@ -563,11 +632,16 @@ impl Storage for PgStorage {
             .bind(cutoff(idempotency_retention(policy.idempotency_keys)))
             .execute(&mut *tx)
             .await?;
+        let results = sqlx::query(sql::PRUNE_RESULTS)
+            .bind(cutoff(policy.results))
+            .execute(&mut *tx)
+            .await?;
         tx.commit().await?;
         Ok(PruneStats {
             jobs: jobs.rows_affected(),
             captures: captures.rows_affected(),
             idempotency_keys: keys.rows_affected(),
+            results: results.rows_affected(),
         })
     }
 }

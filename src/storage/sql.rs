@@ -5,7 +5,7 @@
 //! `UPDATE`, every `SET` expression sees the row as it was before the update
 //! on both databases; several statements below rely on that.
 
-use super::{CaptureRow, JobRow, KeyRow};
+use super::{CaptureRow, JobRow, KeyRow, ResultRow};
 use sqlx::{ColumnIndex, Decode, Row, Type};
 
 macro_rules! job_columns {
@@ -20,6 +20,12 @@ pub(crate) use job_columns;
 macro_rules! capture_columns {
     () => {
         "id, created_at_us, layers, samples, sha256, size_bytes"
+    };
+}
+
+macro_rules! result_columns {
+    () => {
+        "id, created_at_us, source, job_id, position_label, capture_id, outcome, confidence, engine_us, total_us"
     };
 }
 
@@ -74,6 +80,29 @@ pub(crate) const CAPTURE_REFERENCES: &str =
     "SELECT COUNT(*) FROM job_captures jc JOIN jobs j ON j.id = jc.job_id \
      WHERE jc.capture_id = $1 AND j.status IN ('queued', 'running')";
 pub(crate) const DELETE_CAPTURE: &str = "DELETE FROM captures WHERE id = $1";
+
+/// `$1` id, `$2` created, `$3` source, `$4` job id, `$5` position label, `$6` capture id,
+/// `$7` outcome, `$8` confidence, `$9` engine µs, `$10` total µs, `$11` request,
+/// `$12` scan, `$13` response.
+pub(crate) const INSERT_RESULT: &str = concat!(
+    "INSERT INTO results (",
+    result_columns!(),
+    ", request, scan, response) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
+);
+pub(crate) const GET_RESULT: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    ", request, scan, response FROM results WHERE id = $1"
+);
+/// `$1` cursor time or NULL, `$2` cursor id, `$3` since or NULL, `$4` limit.
+pub(crate) const LIST_RESULTS: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    " FROM results WHERE ($1 IS NULL OR created_at_us < $1 OR (created_at_us = $1 AND id < $2)) \
+     AND ($3 IS NULL OR created_at_us >= $3) \
+     ORDER BY created_at_us DESC, id DESC LIMIT $4"
+);
 
 pub(crate) const ACTIVE_JOBS: &str =
     "SELECT COUNT(*) FROM jobs WHERE status IN ('queued', 'running')";
@@ -206,6 +235,7 @@ pub(crate) const PRUNE_CAPTURES: &str =
      (SELECT 1 FROM job_captures jc JOIN jobs j ON j.id = jc.job_id \
       WHERE jc.capture_id = captures.id AND j.status IN ('queued', 'running'))";
 pub(crate) const PRUNE_KEYS: &str = "DELETE FROM idempotency_keys WHERE created_at_us < $1";
+pub(crate) const PRUNE_RESULTS: &str = "DELETE FROM results WHERE created_at_us < $1";
 
 // ---------------------------------------------------------------------------
 // Row decoding, generic over the backend's row type.
@@ -282,5 +312,27 @@ where
         state: get(row, "state")?,
         job_id: get(row, "job_id")?,
         updated_at_us: get(row, "updated_at_us")?,
+    })
+}
+
+pub(crate) fn result_row<R>(row: &R) -> Result<ResultRow, sqlx::Error>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    f64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+{
+    Ok(ResultRow {
+        id: get(row, "id")?,
+        created_at_us: get(row, "created_at_us")?,
+        source: get(row, "source")?,
+        job_id: get(row, "job_id")?,
+        position_label: get(row, "position_label")?,
+        capture_id: get(row, "capture_id")?,
+        outcome: get(row, "outcome")?,
+        confidence: get(row, "confidence")?,
+        engine_us: get(row, "engine_us")?,
+        total_us: get(row, "total_us")?,
     })
 }

@@ -8,7 +8,7 @@
 //! opens the file). Reads use a separate pool of read-only connections,
 //! which WAL lets run beside the writer.
 
-use super::sql::{self, capture_row, job_row, key_row};
+use super::sql::{self, capture_row, job_row, key_row, result_row};
 use super::*;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
@@ -17,11 +17,18 @@ use sqlx::{Row, Sqlite, Transaction};
 use std::path::{Path, PathBuf};
 
 /// The migrations, embedded at compile time.
-const MIGRATIONS: &[(i64, &str, &str)] = &[(
-    1,
-    "init",
-    include_str!("../../migrations/sqlite/0001_init.sql"),
-)];
+const MIGRATIONS: &[(i64, &str, &str)] = &[
+    (
+        1,
+        "init",
+        include_str!("../../migrations/sqlite/0001_init.sql"),
+    ),
+    (
+        2,
+        "results",
+        include_str!("../../migrations/sqlite/0002_results.sql"),
+    ),
+];
 
 /// SQLite storage (see the module docs).
 #[derive(Debug, Clone)]
@@ -100,7 +107,7 @@ impl SqliteStorage {
     /// it was used for).
     async fn reserve_key(&self, idem: &Idempotency, now: i64) -> Result<Reservation> {
         let sha = idem.request_sha256.to_ascii_lowercase();
-        let token = new_id("res_");
+        let token = new_id("rsv_");
         let mut tx = self.begin_write().await?;
         let found = sqlx::query(sql::GET_KEY)
             .bind(&idem.key)
@@ -346,6 +353,66 @@ impl Storage for SqliteStorage {
             .await?;
         tx.commit().await?;
         Ok(CaptureDeletion::Deleted)
+    }
+
+    async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
+        let r = prepare_result(result, self.now_us())?;
+        let m = &r.meta;
+        sqlx::query(sql::INSERT_RESULT)
+            .bind(&m.id)
+            .bind(to_us(m.created_at))
+            .bind(&m.source)
+            .bind(m.job_id.as_deref())
+            .bind(m.position_label.as_deref())
+            .bind(m.capture_id.as_deref())
+            .bind(&m.outcome)
+            .bind(m.confidence)
+            .bind(r.engine_us)
+            .bind(r.total_us)
+            .bind(&r.request)
+            .bind(r.scan)
+            .bind(&r.response)
+            .execute(&self.writer)
+            .await?;
+        Ok(r.meta)
+    }
+
+    async fn get_result(&self, id: &str) -> Result<Option<StoredResult>> {
+        let Some(row) = sqlx::query(sql::GET_RESULT)
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?
+        else {
+            return Ok(None);
+        };
+        let request: String = row.try_get("request")?;
+        let scan: Option<Vec<u8>> = row.try_get("scan")?;
+        let response: String = row.try_get("response")?;
+        stored_result(result_row(&row)?, &request, scan, &response).map(Some)
+    }
+
+    async fn list_results(
+        &self,
+        cursor: Option<&str>,
+        limit: u32,
+        since: Option<OffsetDateTime>,
+    ) -> Result<Page<ResultMeta>> {
+        let limit = check_limit(limit)?;
+        let cursor = cursor.map(|c| Cursor::decode(c, "res_")).transpose()?;
+        let rows = sqlx::query(sql::LIST_RESULTS)
+            .bind(cursor.as_ref().map(|c| c.created_us))
+            .bind(cursor.as_ref().map(|c| c.id.as_str()))
+            .bind(since.map(to_us))
+            .bind(limit + 1)
+            .fetch_all(&self.reader)
+            .await?;
+        let items = rows
+            .iter()
+            .map(|r| result_row(r)?.into_meta())
+            .collect::<Result<Vec<_>>>()?;
+        Ok(paginate(items, limit, |m| {
+            (to_us(m.created_at), m.id.as_str())
+        }))
     }
 
     async fn enqueue(&self, job: NewJob) -> Result<Enqueued> {
@@ -598,11 +665,16 @@ impl Storage for SqliteStorage {
             .bind(cutoff(idempotency_retention(policy.idempotency_keys)))
             .execute(&mut *tx)
             .await?;
+        let results = sqlx::query(sql::PRUNE_RESULTS)
+            .bind(cutoff(policy.results))
+            .execute(&mut *tx)
+            .await?;
         tx.commit().await?;
         Ok(PruneStats {
             jobs: jobs.rows_affected(),
             captures: captures.rows_affected(),
             idempotency_keys: keys.rows_affected(),
+            results: results.rows_affected(),
         })
     }
 }
