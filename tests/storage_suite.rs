@@ -1727,6 +1727,7 @@ fn locate_body(c: &Value) -> Value {
 impl PositionLocator for FakeLocator {
     async fn locate_position(
         &self,
+        _job_id: &str,
         job_request: &Value,
         index: usize,
     ) -> Result<Value, PositionError> {

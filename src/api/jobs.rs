@@ -150,6 +150,7 @@ pub fn check_callback(url: &str, allow_hosts: &[String]) -> Result<(), Problem> 
 pub struct ApiLocator {
     pub storage: Arc<dyn Storage>,
     pub limits: ScanLimits,
+    pub store_inline_scans: bool,
 }
 
 fn problem_value(p: &Problem) -> serde_json::Value {
@@ -159,6 +160,74 @@ fn problem_value(p: &Problem) -> serde_json::Value {
 #[async_trait::async_trait]
 impl PositionLocator for ApiLocator {
     async fn locate_position(
+        &self,
+        job_id: &str,
+        job_request: &serde_json::Value,
+        index: usize,
+    ) -> Result<serde_json::Value, PositionError> {
+        let t0 = std::time::Instant::now();
+        let out = self.locate_inner(job_request, index).await;
+        // the audit trail: every locate, here one position of a job
+        let label = job_request["positions"][index]["label"]
+            .as_str()
+            .map(str::to_string);
+        let capture_id = job_request["positions"][index]["capture_id"]
+            .as_str()
+            .map(str::to_string);
+        let (outcome, response, confidence, engine_us) = match &out {
+            Ok(v) => (
+                "found",
+                v.clone(),
+                v["confidence"].as_f64(),
+                v["diagnostics"]["engine_us"].as_u64(),
+            ),
+            Err(PositionError::NotFound(p)) => ("not_found", p.clone(), None, None),
+            Err(PositionError::Invalid(p)) => ("error", p.clone(), None, None),
+            Err(PositionError::Transient(_)) => return out,
+        };
+        let mut request = job_request.clone();
+        if let Some(o) = request.as_object_mut() {
+            o.remove("positions");
+            o.insert(
+                "position".into(),
+                serde_json::json!({"label": label, "capture_id": capture_id, "index": index}),
+            );
+        }
+        let scan = if self.store_inline_scans {
+            job_request["positions"][index]
+                .get("scan")
+                .map(|s| serde_json::to_vec(&serde_json::json!({"scan": s})).unwrap_or_default())
+        } else {
+            None
+        };
+        let new = crate::storage::NewResult {
+            source: "job".into(),
+            job_id: Some(job_id.to_string()),
+            position_label: label,
+            capture_id,
+            request,
+            scan,
+            outcome: outcome.into(),
+            response,
+            confidence,
+            engine_us,
+            total_us: Some(t0.elapsed().as_micros() as u64),
+        };
+        match self.storage.put_result(new).await {
+            Ok(meta) => out.map(|mut v| {
+                v["result_id"] = serde_json::json!(meta.id);
+                v
+            }),
+            Err(e) => {
+                tracing::warn!(job = job_id, error = %e, "the result could not be stored");
+                out
+            }
+        }
+    }
+}
+
+impl ApiLocator {
+    async fn locate_inner(
         &self,
         job_request: &serde_json::Value,
         index: usize,

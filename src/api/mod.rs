@@ -221,13 +221,17 @@ pub fn locate_inline(
 
 /// Exactly one of `scan` and `capture_id`.
 pub fn check_source(req: &LocateRequest) -> Result<(), Problem> {
-    match (&req.scan, &req.capture_id) {
-        (Some(_), Some(_)) => Err(Problem::at(
+    check_source_parts(req.scan.is_some(), req.capture_id.is_some())
+}
+
+pub fn check_source_parts(scan: bool, capture: bool) -> Result<(), Problem> {
+    match (scan, capture) {
+        (true, true) => Err(Problem::at(
             Kind::ValidationFailed,
             "/capture_id",
             "give either scan or capture_id, not both",
         )),
-        (None, None) => Err(Problem::at(
+        (false, false) => Err(Problem::at(
             Kind::ValidationFailed,
             "/scan",
             "give a scan or a capture_id",

@@ -77,7 +77,13 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
     )
 )]
 pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Body) -> Response {
-    match run(state, headers, body).await {
+    let t0 = std::time::Instant::now();
+    let (outcome, record) = run(state.clone(), headers, body).await;
+    let outcome = match (outcome, record) {
+        (out, Some(rec)) => record_result(&state, rec, out, t0).await,
+        (out, None) => out,
+    };
+    match outcome {
         Ok(r) => {
             metrics::counter!("portloc_locate_outcomes_total", "outcome" => "found", "method" => r.method_str()).increment(1);
             metrics::histogram!("portloc_locate_confidence").record(r.confidence);
@@ -95,53 +101,193 @@ pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Bod
     }
 }
 
-async fn run(state: AppState, headers: HeaderMap, body: Body) -> Result<LocateResponse, Problem> {
-    require_json(&headers)?;
+/// What a decoded locate leaves for the audit trail.
+pub struct Record {
+    /// The request without its scan.
+    pub request: LocateRequest,
+    /// The original body, when it carried an inline scan.
+    pub body: Option<Bytes>,
+}
+
+/// Stores the result and puts its id into the answer. Storage being down
+/// does not stop a locate: the answer then has no `result_id`.
+async fn record_result(
+    state: &AppState,
+    rec: Record,
+    out: Result<LocateResponse, Problem>,
+    t0: std::time::Instant,
+) -> Result<LocateResponse, Problem> {
+    let (outcome, response, confidence, engine_us) = match &out {
+        Ok(r) => (
+            "found",
+            serde_json::to_value(r).unwrap_or_default(),
+            Some(r.confidence),
+            Some(r.diagnostics.engine_us),
+        ),
+        Err(p) => (
+            if p.kind() == Some(Kind::PortNotFound) {
+                "not_found"
+            } else {
+                "error"
+            },
+            serde_json::to_value(p).unwrap_or_default(),
+            None,
+            None,
+        ),
+    };
+    let new = crate::storage::NewResult {
+        source: "locate".into(),
+        job_id: None,
+        position_label: None,
+        capture_id: rec.request.capture_id.clone(),
+        request: serde_json::to_value(&rec.request).unwrap_or_default(),
+        scan: if state.config.results_store_inline_scans {
+            rec.body.map(|b| b.to_vec())
+        } else {
+            None
+        },
+        outcome: outcome.into(),
+        response,
+        confidence,
+        engine_us,
+        total_us: Some(t0.elapsed().as_micros() as u64),
+    };
+    match state.storage.put_result(new).await {
+        Ok(meta) => out.map(|mut r| {
+            r.result_id = Some(meta.id);
+            r
+        }),
+        Err(e) => {
+            tracing::warn!(error = %e, "the result could not be stored");
+            metrics::counter!("portloc_results_store_failures_total").increment(1);
+            out
+        }
+    }
+}
+
+async fn run(
+    state: AppState,
+    headers: HeaderMap,
+    body: Body,
+) -> (Result<LocateResponse, Problem>, Option<Record>) {
+    if let Err(p) = require_json(&headers) {
+        return (Err(p), None);
+    }
     // Bounded: past the cap a client is told to come back, nothing queues in memory.
-    let permit = state
-        .locate_permits
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1))?;
-    let bytes = read_body(&headers, body, state.config.limits.max_body_bytes).await?;
+    let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
+        return (
+            Err(Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1)),
+            None,
+        );
+    };
+    let bytes = match read_body(&headers, body, state.config.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(p) => return (Err(p), None),
+    };
     let limits = state.config.limits.scan_limits();
-    let (req, resp) = tokio::task::spawn_blocking(move || {
+    let body_copy = bytes.clone();
+    let joined = tokio::task::spawn_blocking(move || {
         let _permit = permit;
-        api::locate_inline(&bytes, limits)
+        let t = std::time::Instant::now();
+        let mut req: LocateRequest = api::decode_json(&bytes)?;
+        let decode_us = t.elapsed().as_micros() as u64;
+        let scan = req.scan.take();
+        let out =
+            api::check_source_parts(scan.is_some(), req.capture_id.is_some()).and_then(|_| {
+                match scan {
+                    Some(s) => {
+                        let scan: crate::engine::Scan = s.into();
+                        api::locate(&scan, &req.options(), limits).map(|mut r| {
+                            r.diagnostics.decode_us = Some(decode_us);
+                            Some(r)
+                        })
+                    }
+                    None => Ok(None),
+                }
+            });
+        Ok::<_, Problem>((req, out))
     })
-    .await
-    .map_err(|e| Problem::new(Kind::Internal, format!("the locate task failed: {e}")))??;
-    if let Some(r) = resp {
-        return Ok(r);
+    .await;
+    let (req, out) = match joined {
+        Ok(Ok(x)) => x,
+        Ok(Err(p)) => return (Err(p), None),
+        Err(e) => {
+            return (
+                Err(Problem::new(
+                    Kind::Internal,
+                    format!("the locate task failed: {e}"),
+                )),
+                None,
+            )
+        }
+    };
+    match out {
+        Ok(Some(r)) => {
+            return (
+                Ok(r),
+                Some(Record {
+                    request: req,
+                    body: Some(body_copy),
+                }),
+            )
+        }
+        Err(p) => {
+            let inline = req.capture_id.is_none();
+            return (
+                Err(p),
+                Some(Record {
+                    request: req,
+                    body: inline.then_some(body_copy),
+                }),
+            );
+        }
+        Ok(None) => {}
     }
     // A stored capture.
     let id = req.capture_id.clone().unwrap_or_default();
-    let capture = state
-        .storage
-        .get_capture(&id)
-        .await
-        .map_err(|e| crate::api::jobs::storage_problem(&e))?;
-    let Some(capture) = capture else {
-        return Err(Problem::at(
-            Kind::NotFound,
-            "/capture_id",
-            format!("no capture {id:?}"),
-        ));
+    let capture = match state.storage.get_capture(&id).await {
+        Ok(Some(c)) => c,
+        Ok(None) => {
+            return (
+                Err(Problem::at(
+                    Kind::NotFound,
+                    "/capture_id",
+                    format!("no capture {id:?}"),
+                )),
+                None,
+            )
+        }
+        Err(e) => return (Err(crate::api::jobs::storage_problem(&e)), None),
     };
-    let permit = state
-        .locate_permits
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1))?;
+    let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
+        return (
+            Err(Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1)),
+            None,
+        );
+    };
     let opts = req.options();
-    let mut r = tokio::task::spawn_blocking(move || {
+    let out = tokio::task::spawn_blocking(move || {
         let _permit = permit;
         let scan: ScanDto = api::decode_json(&capture.body)?;
         let scan: crate::engine::Scan = scan.into();
         api::locate(&scan, &opts, limits)
     })
     .await
-    .map_err(|e| Problem::new(Kind::Internal, format!("the locate task failed: {e}")))??;
-    r.diagnostics.capture_id = Some(id);
-    Ok(r)
+    .unwrap_or_else(|e| {
+        Err(Problem::new(
+            Kind::Internal,
+            format!("the locate task failed: {e}"),
+        ))
+    })
+    .map(|mut r| {
+        r.diagnostics.capture_id = Some(id);
+        r
+    });
+    (
+        out,
+        Some(Record {
+            request: req,
+            body: None,
+        }),
+    )
 }

@@ -4,6 +4,7 @@
 mod locate;
 pub mod openapi;
 mod problem_response;
+mod results;
 mod store;
 
 use crate::config::Config;
@@ -126,6 +127,7 @@ impl Application {
         let locator = Arc::new(crate::api::jobs::ApiLocator {
             storage: storage.clone(),
             limits: config.limits.scan_limits(),
+            store_inline_scans: config.results_store_inline_scans,
         });
         let runner = JobRunner::spawn(storage.clone(), locator, runner_cfg, stop_jobs.clone())?;
         spawn_pruner(storage.clone(), config.retention.clone(), stop_jobs.clone());
@@ -201,6 +203,8 @@ fn spawn_pruner(storage: Arc<dyn Storage>, r: crate::config::Retention, stop: Ca
 fn is_open(path: &str, http: &crate::config::Http) -> bool {
     path == "/healthz"
         || path == "/readyz"
+        || path == "/"
+        || path.starts_with("/console/")
         || path.starts_with("/problems/")
         || (http.open_docs
             && (path == "/openapi.json" || path == "/docs" || path.starts_with("/docs/")))
@@ -385,6 +389,13 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs", post(store::create_job).get(store::list_jobs))
         .route("/v1/jobs/{id}", get(store::get_job))
         .route("/v1/jobs/{id}/cancel", post(store::cancel_job))
+        .route("/v1/jobs/{id}/plot.svg", get(results::job_plot))
+        .route("/v1/results", get(results::list_results))
+        .route("/v1/results/{id}", get(results::get_result))
+        .route("/v1/results/{id}/plot.svg", get(results::result_plot))
+        .route("/", get(results::console_index))
+        .route("/console/app.js", get(results::console_js))
+        .route("/console/style.css", get(results::console_css))
         .route("/v1/info", get(info))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -479,7 +490,16 @@ pub struct InfoLimits {
 }
 
 #[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct InfoConsole {
+    /// The console's banner shows below this confidence.
+    pub low_confidence: f64,
+    /// Whether API calls need a key.
+    pub auth: bool,
+}
+
+#[derive(serde::Serialize, utoipa::ToSchema)]
 pub struct Info {
+    pub console: InfoConsole,
     pub name: &'static str,
     pub version: &'static str,
     pub build: &'static str,
@@ -491,6 +511,10 @@ pub struct Info {
 async fn info(State(state): State<AppState>) -> Json<Info> {
     let l = &state.config.limits;
     Json(Info {
+        console: InfoConsole {
+            low_confidence: state.config.low_confidence,
+            auth: state.keys.is_some(),
+        },
         name: "portloc",
         version: env!("CARGO_PKG_VERSION"),
         build: if cfg!(debug_assertions) {

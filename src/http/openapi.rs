@@ -7,14 +7,14 @@ use utoipa::OpenApi;
 #[derive(OpenApi)]
 #[openapi(
     info(title = "portloc", description = "Locates a tanker's filling port from layered RPLIDAR scans. Millimetres and degrees everywhere; errors are RFC 9457 problem+json with a stable type /problems/<slug>."),
-    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
+    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::results::job_plot, super::results::list_results, super::results::get_result, super::results::result_plot, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
         Point3, EdgePointDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
-        Problem, FieldError, super::Info, super::InfoLimits, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, super::store::JobAccepted
+        Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, super::store::JobAccepted
     )),
     modifiers(&SecurityAddon),
-    tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "ops", description = "Health, readiness, info, docs"))
+    tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "results", description = "Every locate, kept, plotted"), (name = "ops", description = "Health, readiness, info, docs"))
 )]
 pub struct ApiDoc;
 

@@ -42,13 +42,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 /// Locates one position of a job; implemented by the HTTP/engine layer.
 #[async_trait::async_trait]
 pub trait PositionLocator: Send + Sync + 'static {
-    /// Locates one position. `job_request` is the whole job request JSON, `index` the position.
+    /// Locates one position of job `job_id`. `job_request` is the whole job request JSON, `index` the position.
     /// Ok(body) is the locate 200 body; Err(PositionError::NotFound(problem)) is a definite
     /// "port not found" (that position's result; NOT retried); Err(PositionError::Invalid(problem))
     /// is a permanent input error (e.g. unknown capture id, no retry, the position records it);
     /// Err(PositionError::Transient(msg)) is retried with backoff.
     async fn locate_position(
         &self,
+        job_id: &str,
         job_request: &serde_json::Value,
         index: usize,
     ) -> Result<serde_json::Value, PositionError>;

@@ -402,7 +402,8 @@ impl Inner {
             let locate = {
                 let locator = self.locator.clone();
                 let request = request.clone();
-                tokio::spawn(async move { locator.locate_position(&request, index).await })
+                let job_id = job.id.clone();
+                tokio::spawn(async move { locator.locate_position(&job_id, &request, index).await })
             };
             let abort = locate.abort_handle();
             let located = tokio::select! {

@@ -1,0 +1,224 @@
+//! Results (the audit trail of every locate), plots and the operator console.
+
+use super::{AppState, ProblemResponse};
+use crate::api::{self, dto::*};
+use crate::problem::{Kind, Problem};
+use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+type Res = Result<Response, ProblemResponse>;
+
+fn sp(e: crate::storage::StorageError) -> ProblemResponse {
+    ProblemResponse(crate::api::jobs::storage_problem(&e))
+}
+
+fn rfc3339(t: time::OffsetDateTime) -> String {
+    t.format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default()
+}
+
+fn meta_json(m: &crate::storage::ResultMeta) -> serde_json::Value {
+    serde_json::json!({
+        "id": m.id, "created_at": rfc3339(m.created_at), "source": m.source, "job_id": m.job_id,
+        "position_label": m.position_label, "capture_id": m.capture_id, "outcome": m.outcome,
+        "confidence": m.confidence, "engine_us": m.engine_us, "total_us": m.total_us,
+    })
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ResultsQuery {
+    /// 1..=1000, default 50.
+    pub limit: Option<u32>,
+    pub cursor: Option<String>,
+    /// RFC 3339: only results at or after this time.
+    pub since: Option<String>,
+}
+
+/// Results, newest first: every locate, direct or in a job.
+#[utoipa::path(get, path = "/v1/results", tag = "results", params(ResultsQuery),
+    responses((status = 200, description = "{items: [result metadata], next_cursor}", body = serde_json::Value),
+              (status = 422, description = "Bad limit, cursor or since", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn list_results(State(st): State<AppState>, Query(q): Query<ResultsQuery>) -> Res {
+    let limit = match q.limit {
+        None => 50,
+        Some(l) if (1..=1000).contains(&l) => l,
+        Some(_) => {
+            return Err(ProblemResponse(Problem::at(
+                Kind::ValidationFailed,
+                "/limit",
+                "must be 1..=1000",
+            )))
+        }
+    };
+    let since = match &q.since {
+        None => None,
+        Some(s) => Some(
+            time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339)
+                .map_err(|_| {
+                    ProblemResponse(Problem::at(
+                        Kind::ValidationFailed,
+                        "/since",
+                        "must be an RFC 3339 time",
+                    ))
+                })?,
+        ),
+    };
+    let page = st
+        .storage
+        .list_results(q.cursor.as_deref(), limit, since)
+        .await
+        .map_err(sp)?;
+    let items: Vec<serde_json::Value> = page.items.iter().map(meta_json).collect();
+    Ok(Json(serde_json::json!({"items": items, "next_cursor": page.next_cursor})).into_response())
+}
+
+/// One result: its request parameters, the answer (or the problem) and timings.
+#[utoipa::path(get, path = "/v1/results/{id}", tag = "results", params(("id" = String, Path, description = "Result id")),
+    responses((status = 200, description = "The result", body = serde_json::Value),
+              (status = 404, description = "No such result", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn get_result(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    let Some(r) = st.storage.get_result(&id).await.map_err(sp)? else {
+        return Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no result {id:?}"),
+        )));
+    };
+    let mut v = meta_json(&r.meta);
+    v["request"] = r.request;
+    v["response"] = r.response;
+    v["scan_stored"] = serde_json::json!(r.scan.is_some());
+    Ok(Json(v).into_response())
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct PlotQuery {
+    /// The top view's layer: an index into the distinct heights, lowest first.
+    pub layer: Option<usize>,
+}
+
+fn svg(body: String) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "image/svg+xml"),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+/// The result drawn: the wall unrolled with every sample, the edges, the
+/// fitted circle and the uncertainty; a top view of one layer; a caption.
+#[utoipa::path(get, path = "/v1/results/{id}/plot.svg", tag = "results", params(("id" = String, Path, description = "Result id"), PlotQuery),
+    responses((status = 200, description = "SVG", body = String, content_type = "image/svg+xml"),
+              (status = 404, description = "No such result", body = Problem, content_type = "application/problem+json"),
+              (status = 409, description = "Nothing to draw: the port was not found, or the scan is no longer stored", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn result_plot(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<PlotQuery>,
+) -> Res {
+    let Some(r) = st.storage.get_result(&id).await.map_err(sp)? else {
+        return Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no result {id:?}"),
+        )));
+    };
+    let resp: LocateResponse = serde_json::from_value(r.response.clone()).map_err(|_| {
+        ProblemResponse(Problem::new(
+            Kind::Conflict,
+            "nothing to draw: this result has no located port",
+        ))
+    })?;
+    let scan_dto: ScanDto = if let Some(body) = &r.scan {
+        let req: LocateRequest = api::decode_json(body)?;
+        req.scan.ok_or_else(|| {
+            ProblemResponse(Problem::new(
+                Kind::Conflict,
+                "the stored request holds no scan",
+            ))
+        })?
+    } else if let Some(cid) = &r.meta.capture_id {
+        let c = st.storage.get_capture(cid).await.map_err(sp)?;
+        let c = c.ok_or_else(|| {
+            ProblemResponse(Problem::new(
+                Kind::Conflict,
+                format!("capture {cid:?} is no longer stored"),
+            ))
+        })?;
+        api::decode_json(&c.body)?
+    } else {
+        return Err(ProblemResponse(Problem::new(
+            Kind::Conflict,
+            "the scan of this result was not stored (results.store_inline_scans)",
+        )));
+    };
+    let created = rfc3339(r.meta.created_at);
+    let body = tokio::task::spawn_blocking(move || {
+        let scan: crate::engine::Scan = scan_dto.into();
+        crate::plot::result_svg(
+            &scan,
+            &resp,
+            &crate::plot::PlotOptions {
+                layer: q.layer,
+                created_at: Some(created),
+                title: None,
+            },
+        )
+    })
+    .await
+    .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+    Ok(svg(body))
+}
+
+/// A job drawn: each position and the fused centre, with error bars against the truth when given.
+#[utoipa::path(get, path = "/v1/jobs/{id}/plot.svg", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "SVG", body = String, content_type = "image/svg+xml"),
+              (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+              (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
+pub async fn job_plot(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+    let Some(j) = st.storage.get_job(&id).await.map_err(sp)? else {
+        return Err(ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no job {id:?}"),
+        )));
+    };
+    let mut v = crate::jobs::job_json(&j);
+    if let Some(t) = j.request.get("truth_mm") {
+        v["truth_mm"] = t.clone();
+    }
+    Ok(svg(crate::plot::job_svg(&v)))
+}
+
+pub async fn console_index() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        include_str!("console/index.html"),
+    )
+        .into_response()
+}
+
+pub async fn console_js() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
+        include_str!("console/app.js"),
+    )
+        .into_response()
+}
+
+pub async fn console_css() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/css; charset=utf-8")],
+        include_str!("console/style.css"),
+    )
+        .into_response()
+}
