@@ -176,6 +176,9 @@ pub struct Problem {
     pub line: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub column: Option<String>,
+    /// For a locate that was recorded: the stored result's id.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub result_id: Option<String>,
     /// The request id, when known.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub instance: Option<String>,
@@ -196,6 +199,7 @@ impl Problem {
             reason: None,
             line: None,
             column: None,
+            result_id: None,
             instance: None,
             retry_after_s: None,
         }

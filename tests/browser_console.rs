@@ -6,7 +6,7 @@
 //! The WebDriver client is the few commands below, over `reqwest` (already a
 //! dependency). Every wait polls the page with a deadline; there is no fixed
 //! sleep. Screenshots go to `target/browser/` (`console.png`,
-//! `not-found.png`, `tablet.png`, `auth-key.png`; `failure-*.png` when a
+//! `not-found.png`, `low-confidence.png`, `tablet.png`, `auth-key.png`; `failure-*.png` when a
 //! wait times out).
 
 mod common;
@@ -108,6 +108,9 @@ impl Drop for Browser {
             .status();
         let _ = self.child.kill();
         let _ = self.child.wait();
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_file(self.out.join(format!("chromedriver-{}.log", self.port)));
+        }
     }
 }
 
@@ -244,6 +247,21 @@ impl Browser {
         .unwrap();
     }
 
+    /// Sizes the window so that the page itself (the viewport) is
+    /// `width` × `height`, as on a screen of that size.
+    async fn set_viewport(&self, width: u32, height: u32) {
+        self.set_window(width, height).await;
+        let v = self
+            .js("return [window.innerWidth, window.innerHeight];", json!([]))
+            .await;
+        let (iw, ih) = (v[0].as_i64().unwrap(), v[1].as_i64().unwrap());
+        let w = (2 * width as i64 - iw).max(width as i64) as u32;
+        let h = (2 * height as i64 - ih).max(height as i64) as u32;
+        if (w, h) != (width, height) {
+            self.set_window(w, h).await;
+        }
+    }
+
     async fn find(&self, css: &str) -> String {
         let v = self
             .cmd(
@@ -253,7 +271,13 @@ impl Browser {
             )
             .await
             .unwrap_or_else(|e| panic!("no element {css}: {e}"));
-        v[ELEMENT].as_str().expect("an element id").to_string()
+        // W3C names the key `element-6066-11e4-a832-4c1c4cd6e7a6`; some
+        // chromedriver builds use another suffix: take the reference given.
+        v.get(ELEMENT)
+            .or_else(|| v.as_object().and_then(|o| o.values().next()))
+            .and_then(Value::as_str)
+            .unwrap_or_else(|| panic!("no element reference for {css}: {v}"))
+            .to_string()
     }
 
     /// A real click (pointer events), as a person would.
@@ -470,8 +494,33 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     let front = post_capture(&app, "paper-front-s0", None).await;
     let flat = post_capture(&app, "no-port", None).await;
     let truth = common::truth("paper-front-s0");
+    // a calibration run over three slide positions, for the jobs list
+    let mut positions = vec![json!({"label": "front", "capture_id": front})];
+    for (label, fx) in [("y-50", "paper-y-50-s0"), ("y+50", "paper-y+50-s0")] {
+        positions.push(json!({"label": label, "capture_id": post_capture(&app, fx, None).await}));
+    }
+    let job = json!({
+        "positions": positions,
+        "port": {"window_deg": [152, 208], "radius_mm": 20.0},
+        "reference": {"window_deg": [170, 190], "ideal_deg": 180.0},
+        "tolerance_mm": 1.0,
+        "truth_mm": truth["center_mm"],
+    });
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .json(&job)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
+    let job_id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
 
     let b = Browser::start(1920, 1080).await;
+    b.set_viewport(1920, 1080).await;
     b.goto(&app.url("/")).await;
     assert_eq!(
         b.js("return document.title;", json!([])).await,
@@ -528,7 +577,7 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
             "centre {key}: shown {shown}, JSON {v}"
         );
     }
-    assert!((radius - answer["radius_mm"].as_f64().unwrap()).abs() <= 0.051);
+    assert!((radius - answer["radius_mm"].as_f64().unwrap()).abs() <= 0.0051);
     assert!((uncertainty - answer["uncertainty_mm"].as_f64().unwrap()).abs() <= 0.0051);
     let conf = answer["confidence"].as_f64().unwrap() * 100.0;
     assert!(
@@ -589,6 +638,55 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
         "the plot is shown large: {}",
         svg["w"]
     );
+
+    // --- the job: listed with its status, its plot shows the fused centre
+    b.wait_for(
+        "the job to succeed in the list",
+        "return !!document.querySelector('#jobs tr[data-id=\"' + arguments[0] + '\"][data-status=\"succeeded\"]');",
+        json!([job_id]),
+    )
+    .await;
+    let row = b.text(&format!("#jobs tr[data-id=\"{job_id}\"]")).await;
+    assert!(
+        row.contains("3/3") && row.contains("SUCCEEDED"),
+        "job row: {row}"
+    );
+    b.click(&format!("#jobs tr[data-id=\"{job_id}\"]")).await;
+    let fused = b
+        .js_async(
+            "const done = arguments[arguments.length - 1];
+             const poll = () => {
+               const p = document.querySelector('#plot'), i = document.querySelector('#plot img');
+               if (p.dataset.state === 'loaded' && i && i.alt.includes(arguments[0]))
+                 fetch(i.src).then(r => r.text()).then(t => done(t)).catch(e => done(String(e)));
+               else setTimeout(poll, 100);
+             };
+             poll();",
+            json!([job_id]),
+        )
+        .await;
+    assert!(
+        fused.as_str().unwrap_or("").contains("id=\"fused\""),
+        "the job plot shows the fused centre"
+    );
+    b.wait_for(
+        "the job JSON",
+        "return document.querySelector('#json').textContent.includes(arguments[0]) || null;",
+        json!([job_id]),
+    )
+    .await;
+
+    // back to the located result for the picture of the screen
+    b.click(&format!("#results tr[data-id=\"{result_id}\"]"))
+        .await;
+    b.wait_for(
+        "the result plot again",
+        "const i = document.querySelector('#plot img');
+         return i && i.alt.includes(arguments[0]) && document.querySelector('#plot').dataset.state === 'loaded' || null;",
+        json!([result_id]),
+    )
+    .await;
+    b.js("window.scrollTo(0, 0);", json!([])).await;
     let shot = b.screenshot("console.png").await;
     eprintln!("screenshot: {}", shot.display());
 
@@ -633,8 +731,35 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     let shot = b.screenshot("not-found.png").await;
     eprintln!("screenshot: {}", shot.display());
 
+    // --- a port found, but not surely enough at a tolerance of 0.05 mm
+    fill_locate_form(&b, &front).await;
+    b.fill("#tolerance", "0.05").await;
+    b.click("#locate-submit").await;
+    b.wait_for(
+        "the low-confidence banner",
+        "const e = document.querySelector('#banner');
+         return !e.hidden && e.dataset.kind === 'warning' && document.querySelector('#answer').classList.contains('low') || null;",
+        json!([]),
+    )
+    .await;
+    let banner = b.text("#banner").await;
+    assert!(
+        banner.contains("DO NOT MOVE THE ARM") && banner.to_lowercase().contains("low confidence"),
+        "banner: {banner}"
+    );
+    assert!(
+        banner.contains("±0.05 mm"),
+        "the banner names the tolerance asked: {banner}"
+    );
+    let shown_conf = shown_number(&b.text("#answer-confidence .main").await);
+    assert!(
+        shown_conf < 90.0,
+        "confidence {shown_conf} % below the 90 % threshold"
+    );
+    b.screenshot("low-confidence.png").await;
+
     // --- a tablet in portrait: the same page, one column, no sideways scroll
-    b.set_window(820, 1180).await;
+    b.set_viewport(820, 1180).await;
     let wide = b
         .wait_for(
             "the narrow layout",
@@ -654,6 +779,7 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
         )
         .await;
     assert!(h.as_f64().unwrap() >= 44.0, "touch-sized buttons: {h}");
+    b.js("window.scrollTo(0, 0);", json!([])).await;
     b.screenshot("tablet.png").await;
 
     b.assert_no_script_errors().await;

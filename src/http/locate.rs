@@ -153,10 +153,16 @@ async fn record_result(
         total_us: Some(t0.elapsed().as_micros() as u64),
     };
     match state.storage.put_result(new).await {
-        Ok(meta) => out.map(|mut r| {
-            r.result_id = Some(meta.id);
-            r
-        }),
+        Ok(meta) => match out {
+            Ok(mut r) => {
+                r.result_id = Some(meta.id);
+                Ok(r)
+            }
+            Err(mut p) => {
+                p.result_id = Some(meta.id);
+                Err(p)
+            }
+        },
         Err(e) => {
             tracing::warn!(error = %e, "the result could not be stored");
             metrics::counter!("portloc_results_store_failures_total").increment(1);

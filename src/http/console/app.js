@@ -106,8 +106,7 @@
     if (state.needKey && $('#key-dialog').open) return;
     state.needKey = true;
     const msg = state.key
-      ? 'That key was refused (401: ' + (err.problem.detail || err.problem.title || 'unauthorized') +
-        '). Check it and enter it again.'
+      ? 'That key was refused (401). Check it and enter it again.'
       : 'This portloc needs an API key. A read key shows results and jobs; locating needs a write key.';
     openKeyDialog(msg, !!state.key);
     setConn('bad', 'key needed');
@@ -144,10 +143,13 @@
   const nf = (d) => new Intl.NumberFormat('en-GB', { minimumFractionDigits: d, maximumFractionDigits: d });
   const NF = [nf(0), nf(1), nf(2), nf(3)];
   function fmt(v, d) { return (typeof v === 'number' && isFinite(v)) ? NF[d].format(v) : '—'; }
+  const NF_SHORT = new Intl.NumberFormat('en-GB', { maximumFractionDigits: 3 });
+  // as given, without padding or rounding away what was typed (0.05 stays 0.05)
+  function fmtShort(v) { return (typeof v === 'number' && isFinite(v)) ? NF_SHORT.format(v) : '—'; }
   function pct(c) {
     if (typeof c !== 'number' || !isFinite(c)) return '—';
     const p = c * 100;
-    if (p > 99.9 && p < 100) return '>99.9 %';
+    if (p > 99.9) return '>99.9 %';
     return NF[1].format(p) + ' %';
   }
   function fmtTime(iso) {
@@ -282,7 +284,6 @@
   function listError(which, e) {
     const note = $('#' + which + '-note');
     if (e.status === 401) { note.textContent = 'needs a key'; return; }
-    if (e.status === 404 && e.type !== '/problems/not-found') { note.textContent = 'not available on this server'; return; }
     if (e.status === 404) { note.textContent = 'not available on this server'; return; }
     note.textContent = (e.problem.title || 'error') + (e.status ? ' (' + e.status + ')' : '');
   }
@@ -309,7 +310,11 @@
     if (items.length) {
       const top = items[0];
       const s = state.bannerSubject;
-      if (!s || (top.id !== s.id && !state.seen.has(top.id))) {
+      if (s && s.fromAnswer && !s.id && !state.seen.has(top.id) &&
+          top.capture_id === s.capture_id && top.outcome === s.outcome) {
+        // the answer just shown, now listed: keep its detail, learn its id
+        setBannerSubject(Object.assign({}, s, { id: top.id, created_at: top.created_at }));
+      } else if (!s || (top.id !== s.id && !state.seen.has(top.id))) {
         setBannerSubject(subjectFromMeta(top));
       } else if (s && top.id === s.id && !s.fromAnswer) {
         setBannerSubject(subjectFromMeta(top));
@@ -383,8 +388,8 @@
     const keep = sel.value;
     const opts = [el('option', { value: '', text: items.length ? '— choose a capture —' : 'no stored captures yet' })];
     for (const c of items) {
-      const label = fmtTime(c.created_at) + ' · ' + (c.layers ?? '?') + ' layers · ' +
-        (c.samples ?? '?') + ' samples · ' + shortId(c.id);
+      const label = fmtTime(c.created_at) + ' · ' + shortId(c.id) + ' · ' + (c.layers ?? '?') + ' layers, ' +
+        fmt(c.samples, 0) + ' samples';
       opts.push(el('option', { value: c.id, text: label, title: c.id }));
     }
     sel.replaceChildren(...opts);
@@ -428,7 +433,7 @@
       kind = 'warning';
       title = 'DO NOT MOVE THE ARM — low confidence ' + pct(s.confidence);
       detail = 'below the ' + pct(state.lowConfidence) + ' threshold' +
-        (s.tolerance ? ' for ±' + fmt(s.tolerance, 1) + ' mm' : '') + ' · ' + where;
+        (s.tolerance ? ' for ±' + fmtShort(s.tolerance) + ' mm' : '') + ' · ' + where;
     }
     if (!kind) {
       b.hidden = true;
@@ -510,7 +515,7 @@
       open.hidden = false;
     } catch (e) {
       if (token !== state.viewToken) return;
-      plotMessage('No plot: ' + (e.problem.detail || e.problem.title || e.message), 'error');
+      plotMessage((e.status === 409 ? 'Nothing to draw: ' : 'No plot: ') + (e.problem.detail || e.problem.title || e.message), 'error');
     } finally {
       if (token === state.viewToken) p.classList.remove('loading');
     }
@@ -543,7 +548,8 @@
     markSelected();
     $('#viewer-title').textContent = 'this answer (not recorded)';
     setJson(body);
-    plotMessage('This answer has no result id, so there is no plot to show.', 'none');
+    plotMessage(body && body.type ? 'No plot for this answer: portloc fitted no circle. What it said is in the JSON tab.'
+      : 'This answer has no result id, so there is no plot to show.', 'none');
   }
 
   // ----------------------------------------------------------------- form
@@ -646,14 +652,14 @@
     center.dataset.x = c.x; center.dataset.y = c.y; center.dataset.z = c.z;
     center.replaceChildren(...['x', 'y', 'z'].map((k) =>
       el('span', { class: 'coord', dataset: { axis: k } }, el('span', { class: 'axis', text: k }), el('span', { class: 'n', text: fmt(c[k], 1) }))));
-    stat('answer-radius', fmt(body.radius_mm, 1) + ' mm',
+    stat('answer-radius', fmt(body.radius_mm, 2) + ' mm',
       typeof body.radius_sigma_mm === 'number' ? '± ' + fmt(body.radius_sigma_mm, 2) + ' mm' : null);
     $('#answer-radius').dataset.value = body.radius_mm;
-    stat('answer-uncertainty', fmt(body.uncertainty_mm, 2) + ' mm', 'σ, worst in-plane axis');
+    stat('answer-uncertainty', fmt(body.uncertainty_mm, 2) + ' mm', '1σ, worst axis');
     $('#answer-uncertainty').dataset.value = body.uncertainty_mm;
     const tol = typeof body.tolerance_mm === 'number' ? body.tolerance_mm : req.tolerance_mm;
     stat('answer-confidence', pct(body.confidence),
-      'P(error ≤ ' + fmt(tol, 1) + ' mm) · threshold ' + pct(state.lowConfidence));
+      'within ±' + fmtShort(tol) + ' mm · min ' + pct(state.lowConfidence));
     $('#answer-confidence').dataset.value = body.confidence;
     $('#answer-confidence').className = 'value ' + (low ? 'warn-text' : 'ok-text');
     $('#answer-found').hidden = false;
@@ -723,7 +729,7 @@
         showAnswerProblem(p, req, true);
         showTab('plot');
         if (p.result_id) openDetail('result', p.result_id);
-        else { showUnrecorded(p); $('#viewer-title').textContent = 'port not found (problem)'; }
+        else { showUnrecorded(p); $('#viewer-title').textContent = 'port not found · capture ' + shortId(req.capture_id); }
       } else {
         const ids = p.pointer ? (POINTERS[p.pointer] || POINTERS[Object.keys(POINTERS).find((k) => p.pointer.startsWith(k))] || []) : [];
         formError((p.title || 'Error') + (p.detail ? ': ' + p.detail : '') + (e.status ? ' (' + e.status + ')' : ''), ids);
@@ -753,7 +759,8 @@
     state.paused = p;
     const b = $('#refresh-toggle');
     b.setAttribute('aria-pressed', String(p));
-    b.textContent = p ? '▶ Resume' : '⏸ Pause';
+    b.querySelector('.label').textContent = p ? 'Resume' : 'Pause';
+    b.querySelector('.i').className = 'i ' + (p ? 'i-play' : 'i-pause');
     b.classList.toggle('active', p);
     tickConn();
     if (!p) refresh();
