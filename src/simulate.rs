@@ -158,6 +158,7 @@ pub fn request(o: &SceneOptions, seed: u64) -> Result<(LocateRequest, TruthDto),
             ideal_deg: 180.0,
         }),
         tolerance_mm: None,
+        paper: None,
     };
     let t = TruthDto {
         port: truth.is_some(),

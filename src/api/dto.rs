@@ -118,6 +118,43 @@ fn default_ideal() -> f64 {
     180.0
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ScreeningDto {
+    /// The paper's text: round n over all layers before round n+1 (default).
+    Rounds,
+    /// The peer script's: 1..4 points at each layer in turn.
+    LayerFirst,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum YawLayerDto {
+    /// The layer at height H, or the nearest that does not cross the port (default).
+    NearestClear,
+    /// The lowest layer, as the peer script.
+    Lowest,
+}
+
+/// Tunables of method "paper"; the defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PaperOptionsDto {
+    /// Eq. (2)/(3) range jump into the hole (default 15 mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jump_mm: Option<f64>,
+    /// Eq. (4)/(5) flatness of the adjacent layer (default 10 mm).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flat_mm: Option<f64>,
+    /// Which rotation of each height is used (default 0, the first).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub screening: Option<ScreeningDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub yaw_layer: Option<YawLayerDto>,
+}
+
 /// Options shared by a locate and by every position of a job.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -131,6 +168,9 @@ pub struct LocateOptions {
     /// What `confidence` refers to (default 5 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tolerance_mm: Option<f64>,
+    /// Tunables of method "paper".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperOptionsDto>,
 }
 
 /// `POST /v1/locate`: exactly one of `scan` and `capture_id`.
@@ -151,6 +191,9 @@ pub struct LocateRequest {
     /// What `confidence` refers to (default 5 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tolerance_mm: Option<f64>,
+    /// Tunables of method "paper".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperOptionsDto>,
 }
 
 impl LocateRequest {
@@ -160,6 +203,7 @@ impl LocateRequest {
             port: self.port.clone(),
             reference: self.reference.clone(),
             tolerance_mm: self.tolerance_mm,
+            paper: self.paper.clone(),
         }
     }
 }

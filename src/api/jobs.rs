@@ -34,6 +34,9 @@ pub struct JobRequest {
     pub reference: Option<ReferenceDto>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tolerance_mm: Option<f64>,
+    /// Tunables of method "paper".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperOptionsDto>,
     /// The true centre, when known: the job then reports the paper's error figures.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub truth_mm: Option<Point3>,
@@ -49,6 +52,7 @@ impl JobRequest {
             port: self.port.clone(),
             reference: self.reference.clone(),
             tolerance_mm: self.tolerance_mm,
+            paper: self.paper.clone(),
         }
     }
 }

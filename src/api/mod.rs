@@ -65,6 +65,24 @@ pub fn engine_config(opts: &LocateOptions, limits: ScanLimits) -> LocateConfig {
         }),
         tolerance_mm: opts.tolerance_mm.unwrap_or(5.0),
         limits,
+        paper: {
+            let d = engine::paper::PaperParams::default();
+            let p = opts.paper.clone().unwrap_or_default();
+            engine::paper::PaperParams {
+                jump_mm: p.jump_mm.unwrap_or(d.jump_mm),
+                flat_mm: p.flat_mm.unwrap_or(d.flat_mm),
+                rotation: p.rotation.unwrap_or(d.rotation),
+                screening: match p.screening {
+                    Some(ScreeningDto::LayerFirst) => engine::paper::Screening::LayerFirst,
+                    _ => engine::paper::Screening::Rounds,
+                },
+                yaw_layer: match p.yaw_layer {
+                    Some(YawLayerDto::Lowest) => engine::paper::YawLayer::Lowest,
+                    _ => engine::paper::YawLayer::NearestClear,
+                },
+                ..d
+            }
+        },
         ..LocateConfig::default()
     }
 }

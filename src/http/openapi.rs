@@ -10,7 +10,7 @@ use utoipa::OpenApi;
     paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::results::job_plot, super::results::list_results, super::results::get_result, super::results::result_plot, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
-        Point3, EdgePointDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
+        Point3, EdgePointDto, PaperOptionsDto, ScreeningDto, YawLayerDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
         Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, super::store::JobAccepted
     )),
     modifiers(&SecurityAddon),
