@@ -13,7 +13,8 @@
 //! location must hold finite numbers and a confidence in [0, 1].
 //!
 //! `PORTLOC_FUZZ_DUMP=FILE` writes the scan built from an input as the JSON
-//! `scan` of a locate request (NaN/inf become null), for a regression test.
+//! `scan` of a locate request (NaN/inf become null), for a regression test;
+//! `PORTLOC_FUZZ_TRACE=1` prints each outcome (to pick seeds that find a port).
 #![no_main]
 
 use arbitrary::Arbitrary;
@@ -108,12 +109,27 @@ enum LayersIn {
 }
 
 #[derive(Arbitrary, Debug)]
+enum WindowIn {
+    /// Around the first hole's bearing (or the wall's): shift in hundredths
+    /// of a degree, half-width 20° + width/20.
+    AroundPort {
+        shift_decideg: i16,
+        width_decideg: u16,
+    },
+    /// Anywhere, [lo, lo + 2 + width] clipped to 360.
+    Absolute { lo_decideg: u16, width_decideg: u16 },
+    /// Anything at all: mostly refused by the config check.
+    Raw(f64, f64),
+}
+
+#[derive(Arbitrary, Debug)]
 struct Options {
-    window_decideg: (u16, u16),
+    window: WindowIn,
     reference: Option<(u16, u16, u16)>,
     radius_decimm: Option<u16>,
+    /// Tenths of a mm; u16::MAX takes `raw_tolerance` instead.
     tolerance_decimm: u16,
-    raw_tolerance: Option<f64>,
+    raw_tolerance: f64,
     layer_first: bool,
     lowest_yaw_layer: bool,
     paper_rotation: u8,
@@ -121,9 +137,10 @@ struct Options {
 
 #[derive(Arbitrary, Debug)]
 struct Input {
+    // options first: a short input still gets to choose them
+    opts: Options,
     sensor: SensorIn,
     layers: LayersIn,
-    opts: Options,
 }
 
 fn sensor(s: &SensorIn) -> SensorPose {
@@ -165,6 +182,8 @@ fn sensor(s: &SensorIn) -> SensorPose {
         }
     }
 }
+
+static TRACE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
 
 struct Rng(u64);
 impl Rng {
@@ -218,7 +237,8 @@ fn scene(s: &Scene) -> Vec<Rotation> {
     for li in 0..layers {
         let z = z0 + dz * li as f64;
         for ri in 0..per_height {
-            let offset = step * (s.offset_frac as f64 / 256.0) * (ri as f64 + 1.0) / per_height as f64;
+            let offset =
+                step * (s.offset_frac as f64 / 256.0) * (ri as f64 + 1.0) / per_height as f64;
             let mut angle = Vec::with_capacity(samples);
             let mut dist = Vec::with_capacity(samples);
             for k in 0..samples {
@@ -289,6 +309,21 @@ fn scene(s: &Scene) -> Vec<Rotation> {
     out
 }
 
+/// The scan angle of the first hole (or of the wall's normal, or 180°).
+fn port_bearing(input: &Input) -> f64 {
+    match &input.layers {
+        LayersIn::Scene(s) => {
+            let wall_a = (s.wall_decideg % 3600) as f64 / 10.0;
+            let da = s
+                .holes
+                .first()
+                .map_or(0.0, |h| (h.angle_decideg % 600) as f64 / 10.0);
+            (wall_a + da).rem_euclid(360.0)
+        }
+        LayersIn::Raw(_) => 180.0,
+    }
+}
+
 fn scan_of(input: &Input) -> Scan {
     let rotations = match &input.layers {
         LayersIn::Scene(s) => scene(s),
@@ -311,10 +346,26 @@ fn scan_of(input: &Input) -> Scan {
 
 fn check(loc: &engine::Location, cfg: &LocateConfig) {
     let finite = |v: f64| v.is_finite();
-    assert!(loc.center_mm.iter().copied().all(finite), "centre {:?} ({cfg:?})", loc.center_mm);
-    assert!(loc.normal.iter().copied().all(finite), "normal {:?}", loc.normal);
-    assert!(finite(loc.radius_mm) && loc.radius_mm > 0.0, "radius {}", loc.radius_mm);
-    assert!(finite(loc.radius_sigma_mm), "radius sigma {}", loc.radius_sigma_mm);
+    assert!(
+        loc.center_mm.iter().copied().all(finite),
+        "centre {:?} ({cfg:?})",
+        loc.center_mm
+    );
+    assert!(
+        loc.normal.iter().copied().all(finite),
+        "normal {:?}",
+        loc.normal
+    );
+    assert!(
+        finite(loc.radius_mm) && loc.radius_mm > 0.0,
+        "radius {}",
+        loc.radius_mm
+    );
+    assert!(
+        finite(loc.radius_sigma_mm),
+        "radius sigma {}",
+        loc.radius_sigma_mm
+    );
     assert!(
         finite(loc.uncertainty_mm) && loc.uncertainty_mm >= 0.0,
         "uncertainty {}",
@@ -325,13 +376,24 @@ fn check(loc: &engine::Location, cfg: &LocateConfig) {
         "confidence {} outside [0, 1]",
         loc.confidence
     );
-    assert!(loc.covariance.iter().copied().all(finite), "covariance {}", loc.covariance);
+    assert!(
+        loc.covariance.iter().copied().all(finite),
+        "covariance {}",
+        loc.covariance
+    );
     assert!(finite(loc.sensor_yaw_deg) && finite(loc.yaw_correction_deg));
     for e in &loc.edge_points {
         assert!(
-            [e.x_mm, e.y_mm, e.z_mm, e.angle_deg, e.distance_mm, e.sigma_mm]
-                .into_iter()
-                .all(finite),
+            [
+                e.x_mm,
+                e.y_mm,
+                e.z_mm,
+                e.angle_deg,
+                e.distance_mm,
+                e.sigma_mm
+            ]
+            .into_iter()
+            .all(finite),
             "edge point {e:?}"
         );
     }
@@ -345,11 +407,30 @@ fuzz_target!(|input: Input| {
         eprintln!("options: {:?}", input.opts);
     }
     let o = &input.opts;
-    let (a, b) = (
-        (o.window_decideg.0 % 3601) as f64 / 10.0,
-        (o.window_decideg.1 % 3601) as f64 / 10.0,
-    );
-    let window = (a.min(b), a.max(b));
+    let window = match o.window {
+        WindowIn::AroundPort {
+            shift_decideg,
+            width_decideg,
+        } => {
+            let centre = port_bearing(&input) + shift_decideg as f64 / 100.0;
+            let half = 20.0 + (width_decideg % 1600) as f64 / 20.0; // ±20..100°
+            (
+                (centre - half).clamp(0.0, 358.0),
+                (centre + half).clamp(2.0, 360.0),
+            )
+        }
+        WindowIn::Absolute {
+            lo_decideg,
+            width_decideg,
+        } => {
+            let lo = (lo_decideg % 3580) as f64 / 10.0;
+            (
+                lo,
+                (lo + 2.0 + (width_decideg % 3600) as f64 / 10.0).min(360.0),
+            )
+        }
+        WindowIn::Raw(a, b) => (a, b),
+    };
     let reference = o.reference.map(|(l, h, i)| {
         let (l, h) = ((l % 3601) as f64 / 10.0, (h % 3601) as f64 / 10.0);
         Reference {
@@ -360,9 +441,11 @@ fuzz_target!(|input: Input| {
     let mut base = LocateConfig {
         radius_mm: o.radius_decimm.map(|r| r as f64 / 10.0),
         reference,
-        tolerance_mm: o
-            .raw_tolerance
-            .unwrap_or(0.1 + (o.tolerance_decimm % 10000) as f64 / 10.0),
+        tolerance_mm: if o.tolerance_decimm == u16::MAX {
+            o.raw_tolerance
+        } else {
+            0.1 + (o.tolerance_decimm % 10000) as f64 / 10.0
+        },
         ..LocateConfig::default()
     };
     base.paper.screening = if o.layer_first {
@@ -383,7 +466,19 @@ fuzz_target!(|input: Input| {
                 window_deg,
                 ..base.clone()
             };
-            match engine::locate(&scan, &cfg) {
+            let out = engine::locate(&scan, &cfg);
+            if *TRACE.get_or_init(|| std::env::var_os("PORTLOC_FUZZ_TRACE").is_some()) {
+                eprintln!(
+                    "outcome {:?} window {}: {}",
+                    method,
+                    window_deg.is_some(),
+                    match &out {
+                        Ok(l) => format!("found {:?} r {:.2}", l.center_mm, l.radius_mm),
+                        Err(e) => format!("{e}"),
+                    }
+                );
+            }
+            match out {
                 Ok(loc) => check(&loc, &cfg),
                 Err(LocateError::InvalidScan(_))
                 | Err(LocateError::InvalidConfig { .. })
