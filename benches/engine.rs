@@ -1,5 +1,7 @@
 //! Engine benchmarks on the paper capture (145 rotations × ~360 samples,
-//! ~1.1 MB of JSON): both methods alone, the serde floor, and parse + locate.
+//! ~1.1 MB of JSON): both methods alone, the serde floor, the service's
+//! decode (plain serde_json first) against the path-tracking one, and
+//! parse + locate. `bench/run` measures the same through the HTTP server.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use portloc::api::{self, dto::LocateRequest};
@@ -30,6 +32,15 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("floor_serde_parse", |b| {
         b.iter(|| serde_json::from_slice::<LocateRequest>(black_box(&body)).unwrap())
+    });
+    g.bench_function("decode_json", |b| {
+        b.iter(|| api::decode_json::<LocateRequest>(black_box(&body)).unwrap())
+    });
+    g.bench_function("decode_tracked_serde_path_to_error", |b| {
+        b.iter(|| {
+            let de = &mut serde_json::Deserializer::from_slice(black_box(&body));
+            serde_path_to_error::deserialize::<_, LocateRequest>(de).unwrap()
+        })
     });
     g.bench_function("parse_and_locate_fit", |b| {
         b.iter(|| api::locate_inline(black_box(&body), Default::default()).unwrap())

@@ -26,6 +26,10 @@ pub struct SceneOptions {
     pub no_behind: bool,
     #[arg(long)]
     pub rotations: Option<usize>,
+    /// Samples per rotation (about; the A1's is about 360): for the scaling benchmark.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples_per_rotation: Option<usize>,
     #[arg(long)]
     pub layer_step_mm: Option<f64>,
     /// Lowest and highest layer (mm); the paper's are 144 and 200.
@@ -96,6 +100,9 @@ pub fn scene(o: &SceneOptions) -> Result<Scene, String> {
     }
     if let Some(r) = o.rotations {
         s.rotations_per_layer = r.max(1);
+    }
+    if let Some(n) = o.samples_per_rotation {
+        s.lidar.samples_per_rotation = n.max(8);
     }
     if let Some(dz) = o.layer_step_mm {
         s.z_step_mm = dz;

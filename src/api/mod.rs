@@ -11,7 +11,22 @@ use std::time::Instant;
 
 /// Decodes JSON into `T`, turning serde's error into a problem that names
 /// the offending field with a JSON pointer.
+///
+/// The body is decoded with plain serde_json first: tracking the path wraps
+/// every value (each of a scan's ~150k numbers) and costs about half as much
+/// again. Only a body that fails is decoded again, with the path tracked,
+/// for the pointer: the same problem as before, for the same bodies.
 pub fn decode_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    match T::deserialize(&mut de) {
+        Ok(v) => Ok(v),
+        Err(_) => decode_json_tracked(bytes),
+    }
+}
+
+/// `decode_json` with the path tracked: the problem names the offending
+/// field with a JSON pointer.
+fn decode_json_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     let value = serde_path_to_error::deserialize(de).map_err(|e| {
         let mut segs: Vec<String> = e

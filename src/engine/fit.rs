@@ -90,6 +90,87 @@ fn bin_of(a: f64) -> usize {
     (a.floor() as i64).rem_euclid(BINS as i64) as usize
 }
 
+/// `bin_of` for a validated sample angle in [0, 360]: truncation is the
+/// floor there, and only 360 wraps. No libm call, no division.
+#[inline]
+fn sample_bin(a: f64) -> usize {
+    debug_assert!((0.0..=360.0).contains(&a));
+    let b = a as i32 as usize; // a cheaper conversion than straight to usize
+    if b >= BINS {
+        b - BINS
+    } else {
+        b
+    }
+}
+
+/// `wrap180`, bit for bit, without `fmod` when |a| < 360 (where `a % 360 == a`).
+#[inline]
+fn wrap180_fast(a: f64) -> f64 {
+    let r = if a.abs() < 360.0 { a } else { a % 360.0 };
+    let mut x = if r < 0.0 { r + 360.0 } else { r };
+    if x > 180.0 {
+        x -= 360.0;
+    }
+    x
+}
+
+/// Is sample `i` a return (`Rotation::range`, without the `Option`)?
+#[inline]
+fn valid(d: f64, q: Option<&[u16]>, i: usize) -> bool {
+    d > 0.0 && q.is_none_or(|q| q[i] != 0)
+}
+
+/// `(sign * a).to_radians().sin_cos()`, bit for bit. Scanner angles come on
+/// a 1/64° grid (the RPLIDAR's q6 fixed point); those are looked up in a
+/// table computed once with the same call, anything else is computed.
+#[inline]
+fn sin_cos_deg(sign: f64, a: f64) -> (f64, f64) {
+    let k = a * 64.0; // exact: a power of two
+    if (0.0..=23040.0).contains(&k) {
+        let ki = k as usize;
+        if ki as f64 == k {
+            let t = trig_table();
+            if sign > 0.0 {
+                return t.pos[ki];
+            }
+            if let Some(neg) = &t.neg {
+                return neg[ki];
+            }
+            let (s, c) = t.pos[ki];
+            return (-s, c);
+        }
+    }
+    (sign * a).to_radians().sin_cos()
+}
+
+struct TrigTable {
+    /// `(k / 64).to_radians().sin_cos()` for k in 0..=23040
+    pos: Vec<(f64, f64)>,
+    /// the same for the negated angles, kept only where the platform's sine
+    /// is not exactly odd (it is with glibc and musl: then `None`)
+    neg: Option<Vec<(f64, f64)>>,
+}
+
+fn trig_table() -> &'static TrigTable {
+    static T: std::sync::OnceLock<TrigTable> = std::sync::OnceLock::new();
+    T.get_or_init(|| {
+        let pos: Vec<(f64, f64)> = (0..=23040)
+            .map(|k| (k as f64 / 64.0).to_radians().sin_cos())
+            .collect();
+        let neg: Vec<(f64, f64)> = (0..=23040)
+            .map(|k| (-(k as f64 / 64.0)).to_radians().sin_cos())
+            .collect();
+        let odd = pos
+            .iter()
+            .zip(&neg)
+            .all(|(p, n)| (-p.0).to_bits() == n.0.to_bits() && p.1.to_bits() == n.1.to_bits());
+        TrigTable {
+            pos,
+            neg: (!odd).then_some(neg),
+        }
+    })
+}
+
 /// The (layer, bin) grid.
 struct Grid {
     rows: usize,
@@ -100,111 +181,476 @@ struct Grid {
     holey: Vec<u32>,
     /// per bin: the wall range, NaN where none
     wall: Vec<f64>,
+    /// per cell: a hole cell or next to one (samples there may be edge pixels)
+    near: Vec<bool>,
 }
 
 impl Grid {
+    fn new(rows: usize) -> Grid {
+        let n = rows * BINS;
+        Grid {
+            rows,
+            min: vec![f64::INFINITY; n],
+            total: vec![0; n],
+            holey: vec![0; n],
+            wall: vec![f64::NAN; BINS],
+            near: Vec::new(),
+        }
+    }
     #[inline]
     fn idx(&self, r: usize, b: usize) -> usize {
         r * BINS + b
-    }
-    /// A hole cell, or next to one: samples there may be edge pixels.
-    fn near_hole(&self, r: usize, b: usize) -> bool {
-        let r0 = r.saturating_sub(1);
-        let r1 = (r + 1).min(self.rows - 1);
-        (r0..=r1).any(|rr| {
-            [BINS - 1, 0, 1]
-                .iter()
-                .any(|&db| self.is_hole(rr, (b + db) % BINS))
-        })
     }
     fn is_hole(&self, r: usize, b: usize) -> bool {
         let i = self.idx(r, b);
         self.wall[b].is_finite() && self.total[i] > 0 && 2 * self.holey[i] > self.total[i]
     }
+    /// Wall range per bin: the lowest cluster of cell ranges holding a quarter
+    /// of the layers (at least 3). Nearer clusters that are too small (a table
+    /// edge, stray returns) are passed over; the port's far cells lie above.
+    fn find_walls(&mut self, jump: f64) {
+        let rows = self.rows;
+        let mut col = Vec::with_capacity(rows);
+        for b in 0..BINS {
+            col.clear();
+            col.extend(
+                (0..rows)
+                    .map(|r| self.min[r * BINS + b])
+                    .filter(|v| v.is_finite()),
+            );
+            if col.len() < 3 {
+                continue;
+            }
+            col.sort_by(|a, b| a.total_cmp(b));
+            let need = (rows / 4).max(3);
+            let band = (jump / 2.0).max(3.0);
+            // j = the first index with col[j] > col[i] + band (a partition
+            // point that only moves up as i does)
+            let mut j = 0;
+            for i in 0..col.len() {
+                j = j.max(i);
+                while j < col.len() && col[j] <= col[i] + band {
+                    j += 1;
+                }
+                if j - i >= need {
+                    self.wall[b] = col[(i + j) / 2];
+                    break;
+                }
+            }
+        }
+    }
+    /// The hole mask, then each cell's 3×3 neighbourhood of it (rows clamped,
+    /// bins around the circle).
+    fn find_near(&mut self) {
+        let rows = self.rows;
+        let mut hole = vec![false; rows * BINS];
+        for r in 0..rows {
+            for b in 0..BINS {
+                hole[r * BINS + b] = self.is_hole(r, b);
+            }
+        }
+        // rows first: a hole in the row below, this one or the one above
+        let mut vert = vec![false; rows * BINS];
+        for r in 0..rows {
+            let (r0, r1) = (r.saturating_sub(1), (r + 1).min(rows - 1));
+            for b in 0..BINS {
+                vert[r * BINS + b] = hole[r0 * BINS + b] | hole[r * BINS + b] | hole[r1 * BINS + b];
+            }
+        }
+        // then the bins either side, around the circle
+        let mut near = vec![false; rows * BINS];
+        for r in 0..rows {
+            let v = &vert[r * BINS..(r + 1) * BINS];
+            for b in 0..BINS {
+                near[r * BINS + b] = v[(b + BINS - 1) % BINS] | v[b] | v[(b + 1) % BINS];
+            }
+        }
+        self.near = near;
+    }
 }
 
+/// Which samples a grid is built from.
+#[derive(Clone, Copy)]
+enum Span {
+    All,
+    /// `lo <= a <= hi`, the port window's test
+    Window(f64, f64),
+    /// a superset of the angles near a centre: enough for every cell a
+    /// query of those angles (and its neighbours) looks at to be complete
+    Around(Intervals),
+}
+
+/// The grid of the samples in `span`: ranges and totals, the wall per bin,
+/// the far counts, the hole neighbourhoods. Only the samples in the span are
+/// visited (by binary search in each rotation's angle order).
 fn build_grid(
     scan: &Scan,
     rows: &[(f64, Vec<usize>)],
-    window: Option<(f64, f64)>,
+    ix: &AngleIndex,
+    span: Span,
     jump: f64,
 ) -> Grid {
-    let n = rows.len() * BINS;
-    let mut g = Grid {
-        rows: rows.len(),
-        min: vec![f64::INFINITY; n],
-        total: vec![0; n],
-        holey: vec![0; n],
-        wall: vec![f64::NAN; BINS],
+    let mut g = Grid::new(rows.len());
+    let ranges = |ri: usize| -> [(usize, usize); 2] {
+        let ang = ix.angles(scan, ri);
+        match span {
+            Span::All => [(0, ang.len()), (0, 0)],
+            Span::Window(lo, hi) => {
+                let p0 = partition_near(ang, lo, |a| a < lo);
+                let p1 = partition_near(ang, hi, |a| a <= hi).max(p0);
+                [(p0, p1), (0, 0)]
+            }
+            Span::Around(iv) => ix.ranges(scan, ri, &iv),
+        }
     };
-    let in_window = |a: f64| window.is_none_or(|(lo, hi)| a >= lo && a <= hi);
-    for (r, (_, rots)) in rows.iter().enumerate() {
-        for &ri in rots {
-            let rot = &scan.rotations[ri];
-            for i in 0..rot.len() {
-                let a = rot.angle_deg[i];
-                if !in_window(a) {
-                    continue;
+    // visits (original index, angle) of the span's samples of rotation `ri`
+    #[inline(always)]
+    fn visit(
+        ix: &AngleIndex,
+        scan: &Scan,
+        ri: usize,
+        ranges: [(usize, usize); 2],
+        mut f: impl FnMut(usize, f64),
+    ) {
+        let ang = ix.angles(scan, ri);
+        for (p0, p1) in ranges {
+            match &ix.sorted[ri] {
+                None => {
+                    for (k, &a) in ang[p0..p1].iter().enumerate() {
+                        f(p0 + k, a);
+                    }
                 }
-                let c = r * BINS + bin_of(a);
-                g.total[c] += 1;
-                if let Some(d) = rot.range(i) {
-                    if d < g.min[c] {
-                        g.min[c] = d;
+                Some((_, idx)) => {
+                    for (&i, &a) in idx[p0..p1].iter().zip(&ang[p0..p1]) {
+                        f(i as usize, a);
                     }
                 }
             }
         }
     }
-    // Wall range per bin: the lowest cluster of cell ranges holding a quarter
-    // of the layers (at least 3). Nearer clusters that are too small (a table
-    // edge, stray returns) are passed over; the port's far cells lie above.
-    let mut col = Vec::with_capacity(rows.len());
-    for b in 0..BINS {
-        col.clear();
-        col.extend(
-            (0..rows.len())
-                .map(|r| g.min[r * BINS + b])
-                .filter(|v| v.is_finite()),
-        );
-        if col.len() < 3 {
-            continue;
-        }
-        col.sort_by(|a, b| a.total_cmp(b));
-        let need = (rows.len() / 4).max(3);
-        let band = (jump / 2.0).max(3.0);
-        for i in 0..col.len() {
-            let j = col.partition_point(|&v| v <= col[i] + band);
-            if j - i >= need {
-                g.wall[b] = col[(i + j) / 2];
-                break;
-            }
-        }
-    }
     for (r, (_, rots)) in rows.iter().enumerate() {
+        let base = r * BINS;
         for &ri in rots {
             let rot = &scan.rotations[ri];
-            for i in 0..rot.len() {
-                let a = rot.angle_deg[i];
-                if !in_window(a) {
-                    continue;
+            let q = rot.quality.as_deref();
+            let dist = &rot.distance_mm[..];
+            let (total, min) = (
+                &mut g.total[base..base + BINS],
+                &mut g.min[base..base + BINS],
+            );
+            visit(ix, scan, ri, ranges(ri), |i, a| {
+                let b = sample_bin(a);
+                total[b] += 1;
+                let d = dist[i];
+                if valid(d, q, i) && d < min[b] {
+                    min[b] = d;
                 }
-                let b = bin_of(a);
-                let w = g.wall[b];
-                if !w.is_finite() {
-                    continue;
+            });
+        }
+    }
+    g.find_walls(jump);
+    for (r, (_, rots)) in rows.iter().enumerate() {
+        let base = r * BINS;
+        for &ri in rots {
+            let rot = &scan.rotations[ri];
+            let q = rot.quality.as_deref();
+            let dist = &rot.distance_mm[..];
+            let (wall, holey) = (&g.wall[..], &mut g.holey[base..base + BINS]);
+            visit(ix, scan, ri, ranges(ri), |i, a| {
+                let b = sample_bin(a);
+                let w = wall[b];
+                // far: no return, or a return behind the wall
+                let d = dist[i];
+                if w.is_finite() && (!valid(d, q, i) || d > w + jump) {
+                    holey[b] += 1;
                 }
-                let far = match rot.range(i) {
-                    None => true,
-                    Some(d) => d > w + jump,
-                };
-                if far {
-                    g.holey[r * BINS + b] += 1;
+            });
+        }
+    }
+    g.find_near();
+    g
+}
+
+/// Every rotation's samples in angle order, so that a window of angles is
+/// found by binary search instead of a pass over every sample.
+struct AngleIndex {
+    /// per rotation: `None` when already in ascending order, else the sorted
+    /// angles and their original indices
+    sorted: Vec<Option<(Vec<f64>, Vec<u32>)>>,
+}
+
+/// Angle intervals that hold every `a` in [0, 360] with
+/// `wrap180(a - center).abs() <= half` (a superset: the exact test follows).
+#[derive(Clone, Copy)]
+struct Intervals {
+    iv: [(f64, f64); 2],
+    n: usize,
+}
+
+impl Intervals {
+    fn new(center: f64, half: f64) -> Intervals {
+        const EPS: f64 = 1e-6;
+        let all = Intervals {
+            iv: [(f64::NEG_INFINITY, f64::INFINITY); 2],
+            n: 1,
+        };
+        if !(center.is_finite() && half.is_finite()) || half + EPS >= 179.0 {
+            return all;
+        }
+        let c = center.rem_euclid(360.0);
+        let (lo, hi) = (c - half - EPS, c + half + EPS);
+        if lo < 0.0 {
+            Intervals {
+                iv: [(0.0, hi), (lo + 360.0, 360.0)],
+                n: 2,
+            }
+        } else if hi > 360.0 {
+            Intervals {
+                iv: [(0.0, hi - 360.0), (lo, 360.0)],
+                n: 2,
+            }
+        } else {
+            Intervals {
+                iv: [(lo, hi), (0.0, -1.0)],
+                n: 1,
+            }
+        }
+    }
+}
+
+impl AngleIndex {
+    fn new(scan: &Scan) -> AngleIndex {
+        let sorted = scan
+            .rotations
+            .iter()
+            .map(|rot| {
+                let a = &rot.angle_deg;
+                // a count, not an early exit: it vectorises
+                let descents: usize = a.windows(2).map(|w| (w[0] > w[1]) as usize).sum();
+                if descents == 0 {
+                    return None;
+                }
+                let mut idx: Vec<u32> = (0..a.len() as u32).collect();
+                idx.sort_by(|&x, &y| a[x as usize].total_cmp(&a[y as usize]));
+                let ang = idx.iter().map(|&i| a[i as usize]).collect();
+                Some((ang, idx))
+            })
+            .collect();
+        AngleIndex { sorted }
+    }
+    #[inline]
+    fn angles<'a>(&'a self, scan: &'a Scan, ri: usize) -> &'a [f64] {
+        match &self.sorted[ri] {
+            None => &scan.rotations[ri].angle_deg,
+            Some((a, _)) => a,
+        }
+    }
+    /// Ranges of sorted positions of rotation `ri` covering the intervals.
+    fn ranges(&self, scan: &Scan, ri: usize, iv: &Intervals) -> [(usize, usize); 2] {
+        let ang = self.angles(scan, ri);
+        let mut out = [(0, 0); 2];
+        for (o, &(lo, hi)) in out.iter_mut().zip(&iv.iv[..iv.n]) {
+            let p0 = partition_near(ang, lo, |a| a < lo);
+            let p1 = partition_near(ang, hi, |a| a <= hi).max(p0);
+            *o = (p0, p1);
+        }
+        out
+    }
+    /// Calls `f(original index, sorted position, angle)` for every sample of
+    /// rotation `ri` with `wrap180(a - center).abs() <= half`, in the
+    /// rotation's original order (as a pass over all samples would).
+    #[allow(clippy::too_many_arguments)]
+    fn visit(
+        &self,
+        scan: &Scan,
+        ri: usize,
+        center: f64,
+        half: f64,
+        ranges: [(usize, usize); 2],
+        scratch: &mut Vec<(u32, u32)>,
+        mut f: impl FnMut(usize, usize, f64),
+    ) {
+        match &self.sorted[ri] {
+            None => {
+                let ang = &scan.rotations[ri].angle_deg;
+                for &(p0, p1) in &ranges {
+                    for (p, &a) in ang[p0..p1].iter().enumerate() {
+                        if wrap180_fast(a - center).abs() <= half {
+                            f(p0 + p, p0 + p, a);
+                        }
+                    }
+                }
+            }
+            Some((ang, idx)) => {
+                scratch.clear();
+                for &(p0, p1) in &ranges {
+                    for p in p0..p1 {
+                        if wrap180_fast(ang[p] - center).abs() <= half {
+                            scratch.push((idx[p], p as u32));
+                        }
+                    }
+                }
+                scratch.sort_unstable();
+                for &(i, p) in scratch.iter() {
+                    f(i as usize, p as usize, ang[p as usize]);
                 }
             }
         }
     }
-    g
+}
+
+/// `ang.partition_point(pred)` for angles sorted in [0, 360], starting from
+/// where `at` would lie if the samples were evenly spread and walking from
+/// there (a few steps), instead of a binary search's chain of dependent loads.
+#[inline]
+fn partition_near(ang: &[f64], at: f64, pred: impl Fn(f64) -> bool) -> usize {
+    let n = ang.len();
+    let g = if at.is_finite() {
+        ((at / 360.0 * n as f64).max(0.0) as usize).min(n)
+    } else if at > 0.0 {
+        n
+    } else {
+        0
+    };
+    let mut p = g;
+    if p < n && pred(ang[p]) {
+        while p < n && pred(ang[p]) {
+            p += 1;
+        }
+    } else {
+        while p > 0 && !pred(ang[p - 1]) {
+            p -= 1;
+        }
+    }
+    p
+}
+
+/// Sensor-frame points (d cos θ, d sin θ) of each rotation's samples, by
+/// sorted position, computed once over the union of the windows asked for
+/// (NaN for samples without a return).
+struct PointCache {
+    per_rot: Vec<(usize, Vec<(f64, f64)>)>,
+}
+
+impl PointCache {
+    fn new(n_rot: usize) -> PointCache {
+        PointCache {
+            per_rot: vec![(0, Vec::new()); n_rot],
+        }
+    }
+    fn ensure(&mut self, scan: &Scan, ix: &AngleIndex, ri: usize, p0: usize, p1: usize) {
+        if p0 >= p1 {
+            return;
+        }
+        let sign = scan.sensor.direction.sign();
+        let rot = &scan.rotations[ri];
+        let q = rot.quality.as_deref();
+        let ang = ix.angles(scan, ri);
+        let orig = |p: usize| match &ix.sorted[ri] {
+            None => p,
+            Some((_, idx)) => idx[p] as usize,
+        };
+        let point = |p: usize| {
+            let i = orig(p);
+            let d = rot.distance_mm[i];
+            if valid(d, q, i) {
+                let (s, c) = sin_cos_deg(sign, ang[p]);
+                (d * c, d * s)
+            } else {
+                (f64::NAN, f64::NAN)
+            }
+        };
+        let (lo, xy) = &mut self.per_rot[ri];
+        if xy.is_empty() {
+            *lo = p0;
+            xy.extend((p0..p1).map(point));
+            return;
+        }
+        let hi = *lo + xy.len();
+        if p0 >= *lo && p1 <= hi {
+            return;
+        }
+        let (nlo, nhi) = (p0.min(*lo), p1.max(hi));
+        let mut v = Vec::with_capacity(nhi - nlo);
+        v.extend((nlo..*lo).map(point));
+        v.extend_from_slice(xy);
+        v.extend((hi..nhi).map(point));
+        *lo = nlo;
+        *xy = v;
+    }
+    #[inline]
+    fn get(&self, ri: usize, p: usize) -> (f64, f64) {
+        let (lo, xy) = &self.per_rot[ri];
+        xy[p - lo]
+    }
+}
+
+/// The scan with its angle index and point cache: what the window queries need.
+struct Samples<'a> {
+    scan: &'a Scan,
+    rows: &'a [(f64, Vec<usize>)],
+    index: AngleIndex,
+    points: PointCache,
+    scratch: Vec<(u32, u32)>,
+}
+
+impl<'a> Samples<'a> {
+    fn new(scan: &'a Scan, rows: &'a [(f64, Vec<usize>)]) -> Samples<'a> {
+        Samples {
+            scan,
+            rows,
+            index: AngleIndex::new(scan),
+            points: PointCache::new(scan.rotations.len()),
+            scratch: Vec::new(),
+        }
+    }
+}
+
+/// Sensor-frame samples near an angle: (sensor angle rad, range or None, row, scan angle).
+struct Near {
+    theta: f64,
+    range: Option<f64>,
+    row: usize,
+}
+
+fn gather(
+    sm: &mut Samples,
+    row_range: (usize, usize),
+    center_deg: f64,
+    half_deg: f64,
+) -> Vec<Near> {
+    let scan = sm.scan;
+    let sign = scan.sensor.direction.sign();
+    let iv = Intervals::new(center_deg, half_deg);
+    let mut out = Vec::new();
+    for (r, (_, rots)) in sm
+        .rows
+        .iter()
+        .enumerate()
+        .take(row_range.1 + 1)
+        .skip(row_range.0)
+    {
+        for &ri in rots {
+            let rot = &scan.rotations[ri];
+            let ranges = sm.index.ranges(scan, ri, &iv);
+            sm.index.visit(
+                scan,
+                ri,
+                center_deg,
+                half_deg,
+                ranges,
+                &mut sm.scratch,
+                |i, _, a| {
+                    out.push(Near {
+                        theta: (sign * a).to_radians(),
+                        range: rot.range(i),
+                        row: r,
+                    })
+                },
+            );
+        }
+    }
+    out
 }
 
 /// A connected set of hole cells.
@@ -272,45 +718,6 @@ fn components(g: &Grid) -> Vec<Component> {
     out
 }
 
-/// Sensor-frame samples near an angle: (sensor angle rad, range or None, row, scan angle).
-struct Near {
-    theta: f64,
-    range: Option<f64>,
-    row: usize,
-}
-
-fn gather(
-    scan: &Scan,
-    rows: &[(f64, Vec<usize>)],
-    row_range: (usize, usize),
-    center_deg: f64,
-    half_deg: f64,
-) -> Vec<Near> {
-    let sign = scan.sensor.direction.sign();
-    let mut out = Vec::new();
-    for (r, (_, rots)) in rows
-        .iter()
-        .enumerate()
-        .take(row_range.1 + 1)
-        .skip(row_range.0)
-    {
-        for &ri in rots {
-            let rot = &scan.rotations[ri];
-            for i in 0..rot.len() {
-                let a = rot.angle_deg[i];
-                if wrap180(a - center_deg).abs() <= half_deg {
-                    out.push(Near {
-                        theta: (sign * a).to_radians(),
-                        range: rot.range(i),
-                        row: r,
-                    });
-                }
-            }
-        }
-    }
-    out
-}
-
 /// The wall as seen from the sensor: the foot direction `u` (unit), distance `dist`.
 #[derive(Debug, Clone, Copy)]
 struct Wall {
@@ -347,28 +754,35 @@ impl Wall {
 
 /// Sensor-frame points of the valid samples near an angle, leaving out
 /// hole cells and their neighbours (edge pixels bias a wall fit).
-fn wall_points(
-    scan: &Scan,
-    rows: &[(f64, Vec<usize>)],
-    grid: &Grid,
-    center_deg: f64,
-    half_deg: f64,
-) -> Vec<(f64, f64)> {
-    let sign = scan.sensor.direction.sign();
+fn wall_points(sm: &mut Samples, grid: &Grid, center_deg: f64, half_deg: f64) -> Vec<(f64, f64)> {
+    let scan = sm.scan;
+    let iv = Intervals::new(center_deg, half_deg);
     let mut out = Vec::new();
-    for (r, (_, rots)) in rows.iter().enumerate() {
+    for (r, (_, rots)) in sm.rows.iter().enumerate() {
+        let near = &grid.near[r * BINS..(r + 1) * BINS];
         for &ri in rots {
-            let rot = &scan.rotations[ri];
-            for i in 0..rot.len() {
-                let a = rot.angle_deg[i];
-                if wrap180(a - center_deg).abs() > half_deg || grid.near_hole(r, bin_of(a)) {
-                    continue;
-                }
-                if let Some(d) = rot.range(i) {
-                    let (s, c) = (sign * a).to_radians().sin_cos();
-                    out.push((d * c, d * s));
-                }
+            let ranges = sm.index.ranges(scan, ri, &iv);
+            for (p0, p1) in ranges {
+                sm.points.ensure(scan, &sm.index, ri, p0, p1);
             }
+            let points = &sm.points;
+            sm.index.visit(
+                scan,
+                ri,
+                center_deg,
+                half_deg,
+                ranges,
+                &mut sm.scratch,
+                |_, p, a| {
+                    if near[sample_bin(a)] {
+                        return;
+                    }
+                    let xy = points.get(ri, p);
+                    if !xy.0.is_nan() {
+                        out.push(xy);
+                    }
+                },
+            );
         }
     }
     out
@@ -377,21 +791,20 @@ fn wall_points(
 /// Robust wall fit in a window, then grown along the same plane up to
 /// `grow_deg` either side: the longer the trace, the better its direction.
 fn fit_wall(
-    scan: &Scan,
-    rows: &[(f64, Vec<usize>)],
+    sm: &mut Samples,
     grid: &Grid,
     center_deg: f64,
     half_deg: f64,
     grow_deg: f64,
 ) -> Option<LineFit> {
     let cfg = RobustLineConfig::default();
-    let pts = wall_points(scan, rows, grid, center_deg, half_deg);
+    let pts = wall_points(sm, grid, center_deg, half_deg);
     let first = robust_line(&pts, &cfg)?;
     if grow_deg <= half_deg {
         return Some(first);
     }
     let band = (4.0 * first.sigma).max(4.0);
-    let mut wide = wall_points(scan, rows, grid, center_deg, grow_deg);
+    let mut wide = wall_points(sm, grid, center_deg, grow_deg);
     wide.retain(|&(x, y)| first.line.signed_distance(x, y).abs() <= band);
     robust_line_from(&wide, first.line, first.sigma, &cfg).or(Some(first))
 }
@@ -490,18 +903,18 @@ impl Found {
 }
 
 fn analyse(
-    scan: &Scan,
-    rows: &[(f64, Vec<usize>)],
+    sm: &mut Samples,
     grid: &Grid,
     comp: &Component,
     cfg: &LocateConfig,
     reference: Option<(Wall, f64, f64)>,
 ) -> Result<Found, NotFound> {
     let p = &cfg.fit;
+    let (scan, rows) = (sm.scan, sm.rows);
     let ext = (2.5 * comp.half_span_deg).max(comp.half_span_deg + 8.0);
     let all_rows = (0, rows.len() - 1);
-    let near = gather(scan, rows, all_rows, comp.center_deg, ext);
-    let first = fit_wall(scan, rows, grid, comp.center_deg, ext, p.wall_grow_deg)
+    let near = gather(sm, all_rows, comp.center_deg, ext);
+    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg)
         .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
     let wall = Wall::from_fit(&first);
     if wall.sigma > 15.0 {
@@ -517,10 +930,15 @@ fn analyse(
     let sign = scan.sensor.direction.sign();
     let c_theta = (sign * comp.center_deg).to_radians();
     let half = comp.half_span_deg.to_radians();
-    for s in &near {
+    // the wall's range along each sample's beam, computed once (NaN: no return)
+    let wall_range: Vec<f64> = near
+        .iter()
+        .map(|s| s.range.map_or(f64::NAN, |_| wall.range_at(s.theta)))
+        .collect();
+    for (s, &rw) in near.iter().zip(&wall_range) {
         if let Some(d) = s.range {
-            if (d - wall.range_at(s.theta)).abs() <= band {
-                let off = wrap180((s.theta - c_theta).to_degrees()).to_radians();
+            if (d - rw).abs() <= band {
+                let off = wrap180_fast((s.theta - c_theta).to_degrees()).to_radians();
                 if off < -half {
                     left_n += 1;
                 } else if off > half {
@@ -560,12 +978,16 @@ fn analyse(
     let s_center = wall.s_of(c_theta);
     let s_half = wall.dist * (half + 1f64.to_radians()).tan();
     let mut by_row: Vec<Vec<(f64, Class, bool)>> = vec![Vec::new(); hi - lo + 1];
-    for smp in near.iter().filter(|s| s.row >= lo && s.row <= hi) {
+    for (smp, &rw) in near
+        .iter()
+        .zip(&wall_range)
+        .filter(|(s, _)| s.row >= lo && s.row <= hi)
+    {
         let s = wall.s_of(smp.theta);
         let (class, is_drop) = match smp.range {
             None => (Class::Ambiguous, true),
             Some(d) => {
-                let e = d - wall.range_at(smp.theta);
+                let e = d - rw;
                 if e.abs() <= band {
                     (Class::Wall, false)
                 } else if e > jump {
@@ -734,16 +1156,16 @@ fn analyse(
 /// Fits the reference plane in its window: returns the wall and the scan
 /// angle beta at which its foot is seen.
 fn fit_reference(
-    scan: &Scan,
-    rows: &[(f64, Vec<usize>)],
+    sm: &mut Samples,
     r: &Reference,
     grid: &Grid,
     grow_deg: f64,
 ) -> Result<(Wall, f64), LocateError> {
+    let scan = sm.scan;
     let (lo, hi) = r.window_deg;
     let center = (lo + hi) / 2.0;
     let half = (hi - lo) / 2.0;
-    let fit = fit_wall(scan, rows, grid, center, half, grow_deg).ok_or_else(|| {
+    let fit = fit_wall(sm, grid, center, half, grow_deg).ok_or_else(|| {
         LocateError::ReferenceNotFound("too few returns in the reference window".into())
     })?;
     let wall = Wall::from_fit(&fit);
@@ -770,22 +1192,45 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     if rows.len() < p.min_layers + 2 {
         return Err(LocateError::PortNotFound(NotFound::TooFewLayers));
     }
-    let grid = build_grid(scan, &rows, cfg.window_deg, p.hole_jump_mm);
+    let __t = std::time::Instant::now();
+    let __dbg = std::env::var("DBG_T").is_ok();
+    macro_rules! ph {
+        ($n:expr) => {
+            if __dbg {
+                eprintln!("{:>14} {:>8.1}", $n, __t.elapsed().as_secs_f64() * 1e6);
+            }
+        };
+    }
+    ph!("rows");
+    let mut sm = Samples::new(scan, &rows);
+    ph!("samples");
+    let window_span = cfg
+        .window_deg
+        .map_or(Span::All, |(lo, hi)| Span::Window(lo, hi));
+    let grid = build_grid(scan, &rows, &sm.index, window_span, p.hole_jump_mm);
+    // The reference plane may lie outside the port window: its fit looks at
+    // a grid of all samples, needed only around the reference window.
+    let full_grid = match (&cfg.reference, cfg.window_deg) {
+        (Some(r), Some(_)) => {
+            let (lo, hi) = r.window_deg;
+            let reach = ((hi - lo) / 2.0).max(p.wall_grow_deg);
+            let span = Span::Around(Intervals::new((lo + hi) / 2.0, reach + 3.0));
+            Some(build_grid(scan, &rows, &sm.index, span, p.hole_jump_mm))
+        }
+        _ => None,
+    };
+    ph!("grids");
     let reference = match &cfg.reference {
         Some(r) => {
-            let full_grid;
-            let full = if cfg.window_deg.is_some() {
-                full_grid = build_grid(scan, &rows, None, p.hole_jump_mm);
-                &full_grid
-            } else {
-                &grid
-            };
-            let (w, beta) = fit_reference(scan, &rows, r, full, p.wall_grow_deg)?;
+            let full = full_grid.as_ref().unwrap_or(&grid);
+            let (w, beta) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
             Some((w, beta, r.ideal_deg))
         }
         None => None,
     };
+    ph!("reference");
     let comps = components(&grid);
+    ph!("components");
     let mut reason: Option<NotFound> = None;
     let note = |reason: &mut Option<NotFound>, r: NotFound| {
         // keep the most telling reason: outside heights > not a port > none
@@ -850,7 +1295,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let n_cands = cands.len();
     let mut found: Vec<Found> = Vec::new();
     for c in &cands {
-        match analyse(scan, &rows, &grid, &c.comp, cfg, reference) {
+        match analyse(&mut sm, &grid, &c.comp, cfg, reference) {
             Ok(f) => found.push(f),
             Err(r) => note(&mut reason, r),
         }
@@ -877,7 +1322,10 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
             reason.unwrap_or(NotFound::NoCandidate),
         ));
     };
-    Ok(to_location(scan, cfg, f, &rows, n_cands))
+    ph!("analyse");
+    let r = to_location(scan, cfg, f, &rows, n_cands);
+    ph!("to_location");
+    Ok(r)
 }
 
 fn to_location(

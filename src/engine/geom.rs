@@ -109,6 +109,293 @@ impl Default for RobustLineConfig {
     }
 }
 
+/// Calls a kernel compiled for AVX2 where the CPU has it, else the same
+/// code for the baseline instruction set. A kernel's lane structure (not
+/// the instruction set) fixes the order of every addition, so both give
+/// the same bits.
+macro_rules! dispatch {
+    ($kernel:ident($($arg:expr),* $(,)?)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                unsafe { simd::avx2::$kernel($($arg),*) }
+            } else {
+                simd::$kernel($($arg),*)
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            simd::$kernel($($arg),*)
+        }
+    }};
+}
+
+/// The IRLS kernels: plain loops over `LANES` interleaved accumulators,
+/// which the compiler turns into vector code.
+mod simd {
+    use super::Line;
+
+    pub const LANES: usize = 8;
+
+    #[inline(always)]
+    fn lane_sum(a: &[f64; LANES]) -> f64 {
+        ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]))
+    }
+
+    /// Tukey-weighted moments of the points about `(x0, y0)`: sums of
+    /// w, w dx, w dy, w dx², w dy², w dx dy, with w = (1 - u²)², u = d / cut
+    /// inside the cut and 0 outside (u² >= 1 exactly when |u| >= 1).
+    #[inline(always)]
+    pub fn moments(
+        xs: &[f64],
+        ys: &[f64],
+        line: &Line,
+        inv_cut: f64,
+        x0: f64,
+        y0: f64,
+    ) -> [f64; 6] {
+        let n = xs.len().min(ys.len());
+        let (xs, ys) = (&xs[..n], &ys[..n]);
+        let mut acc = [[0.0f64; LANES]; 6];
+        let step = |acc: &mut [[f64; LANES]; 6], l: usize, x: f64, y: f64| {
+            let u = line.signed_distance(x, y) * inv_cut;
+            let v = 1.0 - (u * u).min(1.0);
+            let wt = v * v;
+            let (dx, dy) = (x - x0, y - y0);
+            let (wx, wy) = (wt * dx, wt * dy);
+            acc[0][l] += wt;
+            acc[1][l] += wx;
+            acc[2][l] += wy;
+            acc[3][l] += wx * dx;
+            acc[4][l] += wy * dy;
+            acc[5][l] += wx * dy;
+        };
+        let m = n - n % LANES;
+        for (x, y) in xs[..m].chunks_exact(LANES).zip(ys[..m].chunks_exact(LANES)) {
+            for l in 0..LANES {
+                step(&mut acc, l, x[l], y[l]);
+            }
+        }
+        for i in m..n {
+            step(&mut acc, i - m, xs[i], ys[i]);
+        }
+        let mut out = [0.0; 6];
+        for (o, a) in out.iter_mut().zip(&acc) {
+            *o = lane_sum(a);
+        }
+        out
+    }
+
+    /// |distance| of each point to `line` into `out`, and how many are
+    /// below `limit`, below `edges[0]`, and at or above each edge (while
+    /// below `limit`).
+    #[inline(always)]
+    pub fn abs_dist_counts(
+        xs: &[f64],
+        ys: &[f64],
+        line: &Line,
+        out: &mut [f64],
+        limit: f64,
+        edges: &[f64; 5],
+    ) -> (usize, usize, [usize; 5]) {
+        let n = xs.len().min(ys.len()).min(out.len());
+        let (xs, ys, out) = (&xs[..n], &ys[..n], &mut out[..n]);
+        let (mut kept, mut below) = (0u64, 0u64);
+        let mut ge = [0u64; 5];
+        for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
+            let a = line.signed_distance(x, y).abs();
+            *o = a;
+            let k = a < limit;
+            kept += k as u64;
+            below += (k & (a < edges[0])) as u64;
+            for e in 0..5 {
+                ge[e] += (k & (a >= edges[e])) as u64;
+            }
+        }
+        (kept as usize, below as usize, ge.map(|v| v as usize))
+    }
+
+    /// Sums over the points with |d| < cut of 1, t and t² (t along the line).
+    #[inline(always)]
+    pub fn inlier_moments(xs: &[f64], ys: &[f64], line: &Line, cut: f64) -> ([f64; 3], usize) {
+        let n = xs.len().min(ys.len());
+        let (xs, ys) = (&xs[..n], &ys[..n]);
+        let (tx, ty) = (-line.ny, line.nx);
+        let mut acc = [[0.0f64; LANES]; 3];
+        let mut count = 0u64;
+        let mut step = |acc: &mut [[f64; LANES]; 3], l: usize, x: f64, y: f64| {
+            let keep = line.signed_distance(x, y).abs() < cut;
+            let t = tx * x + ty * y;
+            let (one, t) = if keep { (1.0, t) } else { (0.0, 0.0) };
+            acc[0][l] += one;
+            acc[1][l] += t;
+            acc[2][l] += t * t;
+            count += keep as u64;
+        };
+        let m = n - n % LANES;
+        for (x, y) in xs[..m].chunks_exact(LANES).zip(ys[..m].chunks_exact(LANES)) {
+            for l in 0..LANES {
+                step(&mut acc, l, x[l], y[l]);
+            }
+        }
+        for i in m..n {
+            step(&mut acc, i - m, xs[i], ys[i]);
+        }
+        (
+            [lane_sum(&acc[0]), lane_sum(&acc[1]), lane_sum(&acc[2])],
+            count as usize,
+        )
+    }
+
+    /// Appends to `out` the values `v` of `a` with `lo <= v < hi` and
+    /// `v < limit`, in order: the test of 64 values is packed into a bit
+    /// mask (vector compares, no branch per value), then the few set bits
+    /// are visited.
+    #[inline(always)]
+    pub fn select_range(a: &[f64], lo: f64, hi: f64, limit: f64, out: &mut Vec<f64>) {
+        for c in a.chunks(64) {
+            let mut m = 0u64;
+            for (k, &v) in c.iter().enumerate() {
+                m |= (((v >= lo) & (v < hi) & (v < limit)) as u64) << k;
+            }
+            while m != 0 {
+                out.push(c[m.trailing_zeros() as usize]);
+                m &= m - 1;
+            }
+        }
+    }
+
+    /// How many points have a squared residual below `bm`.
+    #[inline(always)]
+    pub fn count_below(xs: &[f64], ys: &[f64], line: &Line, bm: f64) -> usize {
+        let mut c = 0u64;
+        for (&x, &y) in xs.iter().zip(ys) {
+            c += (line.signed_distance(x, y).powi(2) < bm) as u64;
+        }
+        c as usize
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    pub mod avx2 {
+        use super::super::Line;
+
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn moments(
+            xs: &[f64],
+            ys: &[f64],
+            line: &Line,
+            inv_cut: f64,
+            x0: f64,
+            y0: f64,
+        ) -> [f64; 6] {
+            super::moments(xs, ys, line, inv_cut, x0, y0)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn abs_dist_counts(
+            xs: &[f64],
+            ys: &[f64],
+            line: &Line,
+            out: &mut [f64],
+            limit: f64,
+            edges: &[f64; 5],
+        ) -> (usize, usize, [usize; 5]) {
+            super::abs_dist_counts(xs, ys, line, out, limit, edges)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn inlier_moments(
+            xs: &[f64],
+            ys: &[f64],
+            line: &Line,
+            cut: f64,
+        ) -> ([f64; 3], usize) {
+            super::inlier_moments(xs, ys, line, cut)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn select_range(a: &[f64], lo: f64, hi: f64, limit: f64, out: &mut Vec<f64>) {
+            super::select_range(a, lo, hi, limit, out)
+        }
+
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn count_below(xs: &[f64], ys: &[f64], line: &Line, bm: f64) -> usize {
+            super::count_below(xs, ys, line, bm)
+        }
+    }
+}
+
+/// The exact `median` (element `len / 2` in order) of the kept `|d|`
+/// (those below `limit`), or `None` when fewer than 3 are kept. `a` holds
+/// every `|d|`; the counts locate the median's rank against a window of
+/// edges guessed around the last median, so that usually only the values in
+/// one quarter of it are selected from.
+fn median_kept(
+    a: &[f64],
+    limit: f64,
+    edges: &[f64; 5],
+    (kept, below, ge): (usize, usize, [usize; 5]),
+    buf: &mut Vec<f64>,
+) -> Option<f64> {
+    if kept < 3 {
+        return None;
+    }
+    let k = kept / 2;
+    let mut from = below;
+    let mut found = None;
+    for q in 0..4 {
+        let in_q = ge[q] - ge[q + 1];
+        if k >= from && k < from + in_q {
+            found = Some((edges[q], edges[q + 1], k - from));
+            break;
+        }
+        from += in_q;
+    }
+    let (lo, hi, rank) = found.unwrap_or((f64::NEG_INFINITY, f64::INFINITY, k));
+    // (no data-dependent branch per value: it would mispredict)
+    buf.clear();
+    dispatch!(select_range(a, lo, hi, limit, buf));
+    let (_, m, _) = buf.select_nth_unstable_by(rank, |a, b| a.total_cmp(b));
+    Some(*m)
+}
+
+/// The weighted TLS line from the Tukey-weighted moments of the residuals of
+/// `line` at `cut`, taken about `(x0, y0)` (the previous weighted mean,
+/// close to the new one, so no precision is lost). Returns the line and the
+/// new weighted mean.
+fn weighted_tls(
+    xs: &[f64],
+    ys: &[f64],
+    line: &Line,
+    cut: f64,
+    (x0, y0): (f64, f64),
+) -> Option<(Line, (f64, f64))> {
+    let [sw, sx, sy, mxx, myy, mxy] = dispatch!(moments(xs, ys, line, 1.0 / cut, x0, y0));
+    if sw <= 0.0 {
+        return None;
+    }
+    let (ex, ey) = (sx / sw, sy / sw);
+    let sxx = mxx - sx * ex;
+    let syy = myy - sy * ey;
+    let sxy = mxy - sx * ey;
+    let (mx, my) = (x0 + ex, y0 + ey);
+    // The normal is the eigenvector of the scatter matrix with the smaller eigenvalue.
+    let theta = 0.5 * (2.0 * sxy).atan2(sxx - syy); // direction of the line
+    let (nx, ny) = (-theta.sin(), theta.cos());
+    if !(nx.is_finite() && ny.is_finite()) {
+        return None;
+    }
+    Some((
+        Line {
+            nx,
+            ny,
+            c: nx * mx + ny * my,
+        },
+        (mx, my),
+    ))
+}
+
 /// Robust line fit: least-median-of-squares start over a deterministic set of
 /// candidate pairs, then iteratively reweighted TLS with Tukey's biweight.
 /// The port, what is behind it, side walls and stray returns are outliers.
@@ -121,8 +408,11 @@ pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit
     let k = n.min(24);
     let pick: Vec<usize> = (0..k).map(|i| i * (n - 1) / (k - 1).max(1)).collect();
     let mut best: Option<(f64, Line)> = None;
-    let mut res = Vec::with_capacity(n);
     let stride = (n / 400).max(1); // the median is judged on a subsample
+    let (sx, sy): (Vec<f64>, Vec<f64>) = pts.iter().step_by(stride).copied().unzip();
+    let m = sx.len();
+    let kmed = m / 2;
+    let mut res = Vec::with_capacity(m);
     for a in 0..k {
         for b in a + 1..k {
             let (p, q) = (pts[pick[a]], pts[pick[b]]);
@@ -136,11 +426,31 @@ pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit
                 ny: dx / len,
                 c: (-dy * p.0 + dx * p.1) / len,
             };
+            // The median beats the best so far exactly when more than half
+            // of the squared residuals lie below it: count before selecting,
+            // and stop counting once the outcome is certain.
+            if let Some((bm, _)) = best {
+                let mut below = 0usize;
+                let mut done = 0usize;
+                let mut decided = false;
+                for (xc, yc) in sx.chunks(128).zip(sy.chunks(128)) {
+                    below += dispatch!(count_below(xc, yc, &l, bm));
+                    done += xc.len();
+                    if below > kmed || below + (m - done) <= kmed {
+                        decided = true;
+                        break;
+                    }
+                }
+                debug_assert!(decided);
+                if below <= kmed {
+                    continue;
+                }
+            }
             res.clear();
             res.extend(
-                pts.iter()
-                    .step_by(stride)
-                    .map(|&(x, y)| l.signed_distance(x, y).powi(2)),
+                sx.iter()
+                    .zip(&sy)
+                    .map(|(&x, &y)| l.signed_distance(x, y).powi(2)),
             );
             let med = median(&mut res);
             if best.as_ref().is_none_or(|(m, _)| med < *m) {
@@ -164,24 +474,26 @@ pub fn robust_line_from(
     if n < 3 {
         return None;
     }
+    let (xs, ys): (Vec<f64>, Vec<f64>) = pts.iter().copied().unzip();
     let mut line = start;
     let mut sigma = sigma0.max(cfg.min_sigma);
-    let mut res = Vec::with_capacity(n);
-    let mut w = vec![0.0; n];
+    let mut buf = Vec::new();
+    let mut absd = vec![0.0; n];
+    // the median |residual| is guessed from the last one
+    let mut guess = sigma / 1.4826;
+    let mut mean = (
+        xs.iter().sum::<f64>() / n as f64,
+        ys.iter().sum::<f64>() / n as f64,
+    );
     let mut converged = false;
     let mut iterations = 0;
     for it in 0..cfg.max_iterations {
         iterations = it + 1;
         let cut = cfg.tukey_c * sigma;
-        for (wi, &(x, y)) in w.iter_mut().zip(pts) {
-            let u = line.signed_distance(x, y) / cut;
-            *wi = if u.abs() < 1.0 {
-                (1.0 - u * u).powi(2)
-            } else {
-                0.0
-            };
-        }
-        let Some(new) = tls_line(pts, &w) else { break };
+        let Some((new, m)) = weighted_tls(&xs, &ys, &line, cut, mean) else {
+            break;
+        };
+        mean = m;
         let new = if new.nx * line.nx + new.ny * line.ny < 0.0 {
             Line {
                 nx: -new.nx,
@@ -195,14 +507,13 @@ pub fn robust_line_from(
         let dc = (new.c - line.c).abs();
         line = new;
         // Re-estimate the scale from the residuals of the points kept.
-        res.clear();
-        res.extend(
-            pts.iter()
-                .map(|&(x, y)| line.signed_distance(x, y).abs())
-                .filter(|r| *r < 3.0 * cut),
-        );
-        if res.len() >= 3 {
-            sigma = (1.4826 * median(&mut res)).max(cfg.min_sigma);
+        let limit = 3.0 * cut;
+        let g = guess;
+        let edges = [g * 0.85, g * 0.925, g, g * 1.075, g * 1.15];
+        let counts = dispatch!(abs_dist_counts(&xs, &ys, &line, &mut absd, limit, &edges));
+        if let Some(m) = median_kept(&absd, limit, &edges, counts, &mut buf) {
+            sigma = (1.4826 * m).max(cfg.min_sigma);
+            guess = m;
         }
         if dang < cfg.tolerance && dc < cfg.tolerance * 1e3 {
             converged = true;
@@ -211,18 +522,7 @@ pub fn robust_line_from(
     }
     // Covariance from the inliers: normal angle and offset.
     let cut = cfg.tukey_c * sigma;
-    let (mut sw, mut st, mut stt) = (0.0, 0.0, 0.0);
-    let mut inliers = 0usize;
-    let (tx, ty) = (-line.ny, line.nx);
-    for &(x, y) in pts {
-        if line.signed_distance(x, y).abs() < cut {
-            let t = tx * x + ty * y;
-            sw += 1.0;
-            st += t;
-            stt += t * t;
-            inliers += 1;
-        }
-    }
+    let ([sw, st, stt], inliers) = dispatch!(inlier_moments(&xs, &ys, &line, cut));
     if inliers < 3 {
         return None;
     }

@@ -27,6 +27,29 @@ fn gauss_legendre(n: usize) -> Vec<(f64, f64)> {
     out
 }
 
+/// `libm::erf(x)` is exactly 1.0 for x >= 6 (it returns `1 - tiny` there).
+const ERF_ONE: f64 = 6.0;
+
+#[inline]
+fn erf_or_one(x: f64) -> f64 {
+    if x >= ERF_ONE {
+        1.0
+    } else {
+        libm::erf(x)
+    }
+}
+
+/// The value the quadrature takes when the ball holds the whole
+/// integration range (every node at the 8.5 clamp, every erf exactly 1):
+/// the same sums, computed once.
+fn saturated() -> f64 {
+    static P: OnceLock<f64> = OnceLock::new();
+    *P.get_or_init(|| {
+        let q = normal_integral(8.5, |_| 1.0);
+        normal_integral(8.5, |_| q).clamp(0.0, 1.0)
+    })
+}
+
 fn nodes() -> &'static [(f64, f64)] {
     static N: OnceLock<Vec<(f64, f64)>> = OnceLock::new();
     N.get_or_init(|| gauss_legendre(40))
@@ -66,6 +89,17 @@ pub fn prob_within_ball(cov: &nalgebra::Matrix3<f64>, t: f64) -> f64 {
     lam.sort_by(|a, b| b.total_cmp(a));
     let (l1, l2, l3) = (lam[0], lam[1], lam[2]);
     let t2 = t * t;
+    // Far inside the ball (t beyond ~8.5 sigma on every axis): z3max and
+    // every z2max sit at the 8.5 clamp and every erf argument is >= 6, so
+    // the quadrature below is a constant. Its value, without 1600 erfs.
+    if t2 >= (72.25 * (l2 + l3) + 2.0 * ERF_ONE * ERF_ONE * l1) * (1.0 + 1e-9) {
+        return saturated();
+    }
+    quadrature(t2, l1, l2, l3)
+}
+
+/// The nested Gauss–Legendre quadrature of `prob_within_ball`.
+fn quadrature(t2: f64, l1: f64, l2: f64, l3: f64) -> f64 {
     let z3max = (t2 / l3).sqrt().min(8.5);
     let p = normal_integral(z3max, |z3| {
         let s3 = t2 - l3 * z3 * z3;
@@ -78,7 +112,7 @@ pub fn prob_within_ball(cov: &nalgebra::Matrix3<f64>, t: f64) -> f64 {
             if s2 <= 0.0 {
                 0.0
             } else {
-                libm::erf((s2 / (2.0 * l1)).sqrt())
+                erf_or_one((s2 / (2.0 * l1)).sqrt())
             }
         })
     });
@@ -99,6 +133,27 @@ mod tests {
                 - (2.0 / std::f64::consts::PI).sqrt() * x * (-x * x / 2.0).exp();
             let got = prob_within_ball(&(Matrix3::identity() * (s * s)), t);
             assert!((got - want).abs() < 1e-5, "s={s} t={t}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn shortcuts_are_exact() {
+        // erf is exactly 1 from 6 on, as erf_or_one assumes
+        for x in [6.0, 6.5, 8.0, 30.0, 1e300] {
+            assert_eq!(libm::erf(x), 1.0);
+        }
+        // the saturated value is what the quadrature gives there, bit for bit
+        for &(l1, l2, l3, t) in &[
+            (0.04, 0.01, 1e-6, 5.0),
+            (0.1, 0.1, 0.05, 5.0),
+            (1e-18, 1e-18, 1e-18, 0.1),
+        ] {
+            let t2: f64 = t * t;
+            assert!(t2 >= 72.25 * (l2 + l3) + 72.0 * l1);
+            assert_eq!(
+                quadrature(t2, l1, l2, l3).clamp(0.0, 1.0).to_bits(),
+                saturated().to_bits()
+            );
         }
     }
 

@@ -175,22 +175,23 @@ impl Scan {
             ));
         }
         for (li, r) in self.rotations.iter().enumerate() {
-            let l = li.to_string();
+            // the layer's path segment, made only for an error
+            let l = || li.to_string();
             if !r.z_mm.is_finite() || r.z_mm.abs() > 1e7 {
                 return Err(ScanError::at(
-                    &["layers", &l, "z_mm"],
+                    &["layers", &l(), "z_mm"],
                     "must be a finite number",
                 ));
             }
             if r.angle_deg.is_empty() {
                 return Err(ScanError::at(
-                    &["layers", &l, "angle_deg"],
+                    &["layers", &l(), "angle_deg"],
                     "must hold at least one sample",
                 ));
             }
             if r.angle_deg.len() > limits.max_samples_per_rotation {
                 return Err(ScanError::at(
-                    &["layers", &l, "angle_deg"],
+                    &["layers", &l(), "angle_deg"],
                     format!(
                         "holds {} samples; the limit is {} per rotation",
                         r.angle_deg.len(),
@@ -200,7 +201,7 @@ impl Scan {
             }
             if r.distance_mm.len() != r.angle_deg.len() {
                 return Err(ScanError::at(
-                    &["layers", &l, "distance_mm"],
+                    &["layers", &l(), "distance_mm"],
                     format!(
                         "holds {} values but angle_deg holds {}",
                         r.distance_mm.len(),
@@ -211,7 +212,7 @@ impl Scan {
             if let Some(q) = &r.quality {
                 if q.len() != r.angle_deg.len() {
                     return Err(ScanError::at(
-                        &["layers", &l, "quality"],
+                        &["layers", &l(), "quality"],
                         format!(
                             "holds {} values but angle_deg holds {}",
                             q.len(),
@@ -220,23 +221,28 @@ impl Scan {
                     ));
                 }
             }
-            for (i, &a) in r.angle_deg.iter().enumerate() {
-                if !a.is_finite() || !(0.0..=360.0).contains(&a) {
-                    return Err(ScanError::at(
-                        &["layers", &l, "angle_deg", &i.to_string()],
-                        "must be a finite angle in [0, 360] degrees",
-                    ));
+            // Branch-free checks first (they vectorise); the exact index only on failure.
+            if any_outside(&r.angle_deg, 0.0, 360.0) {
+                for (i, &a) in r.angle_deg.iter().enumerate() {
+                    if !a.is_finite() || !(0.0..=360.0).contains(&a) {
+                        return Err(ScanError::at(
+                            &["layers", &l(), "angle_deg", &i.to_string()],
+                            "must be a finite angle in [0, 360] degrees",
+                        ));
+                    }
                 }
             }
-            for (i, &d) in r.distance_mm.iter().enumerate() {
-                if !d.is_finite() || d < 0.0 || d > limits.max_distance_mm {
-                    return Err(ScanError::at(
-                        &["layers", &l, "distance_mm", &i.to_string()],
-                        format!(
-                            "must be 0 (no return) or a positive distance up to {} mm",
-                            limits.max_distance_mm
-                        ),
-                    ));
+            if any_outside(&r.distance_mm, 0.0, limits.max_distance_mm) {
+                for (i, &d) in r.distance_mm.iter().enumerate() {
+                    if !d.is_finite() || d < 0.0 || d > limits.max_distance_mm {
+                        return Err(ScanError::at(
+                            &["layers", &l(), "distance_mm", &i.to_string()],
+                            format!(
+                                "must be 0 (no return) or a positive distance up to {} mm",
+                                limits.max_distance_mm
+                            ),
+                        ));
+                    }
                 }
             }
         }
@@ -246,6 +252,21 @@ impl Scan {
     pub fn sample_count(&self) -> usize {
         self.rotations.iter().map(|r| r.len()).sum()
     }
+}
+
+/// True when some value is not finite or lies outside `[lo, hi]`: a
+/// superset test of the per-sample checks, written as a count of the values
+/// inside so that it vectorises (NaN fails both comparisons).
+#[inline]
+fn any_outside(v: &[f64], lo: f64, hi: f64) -> bool {
+    if !(lo.is_finite() && hi.is_finite()) {
+        return v.iter().any(|&x| !(x.is_finite() && x >= lo && x <= hi));
+    }
+    let mut inside = 0u64;
+    for &x in v {
+        inside += ((x >= lo) & (x <= hi)) as u64;
+    }
+    inside != v.len() as u64
 }
 
 /// Rotations grouped by height, lowest first. Heights closer than 1 µm are
