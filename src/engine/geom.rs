@@ -104,7 +104,7 @@ impl Default for RobustLineConfig {
             tukey_c: 4.685,
             min_sigma: 0.2,
             max_iterations: 30,
-            tolerance: 1e-9,
+            tolerance: 1e-7,
         }
     }
 }
@@ -463,6 +463,9 @@ pub fn robust_line(pts: &[(f64, f64)], cfg: &RobustLineConfig) -> Option<LineFit
     robust_line_from(pts, line, sigma, cfg)
 }
 
+/// Relative change of the robust scale below which it is held fixed.
+const SCALE_SETTLED: f64 = 1e-3;
+
 /// Iteratively reweighted TLS (Tukey's biweight) from a given start line and scale.
 pub fn robust_line_from(
     pts: &[(f64, f64)],
@@ -486,6 +489,7 @@ pub fn robust_line_from(
         ys.iter().sum::<f64>() / n as f64,
     );
     let mut converged = false;
+    let mut scale_settled = false;
     let mut iterations = 0;
     for it in 0..cfg.max_iterations {
         iterations = it + 1;
@@ -506,14 +510,20 @@ pub fn robust_line_from(
         let dang = (new.nx * line.ny - new.ny * line.nx).abs();
         let dc = (new.c - line.c).abs();
         line = new;
-        // Re-estimate the scale from the residuals of the points kept.
-        let limit = 3.0 * cut;
-        let g = guess;
-        let edges = [g * 0.85, g * 0.925, g, g * 1.075, g * 1.15];
-        let counts = dispatch!(abs_dist_counts(&xs, &ys, &line, &mut absd, limit, &edges));
-        if let Some(m) = median_kept(&absd, limit, &edges, counts, &mut buf) {
-            sigma = (1.4826 * m).max(cfg.min_sigma);
-            guess = m;
+        // Re-estimate the scale from the residuals of the points kept, until
+        // it settles (a relative change below `SCALE_SETTLED`): from then on
+        // the line alone iterates, with the scale held.
+        if !scale_settled {
+            let limit = 3.0 * cut;
+            let g = guess;
+            let edges = [g * 0.85, g * 0.925, g, g * 1.075, g * 1.15];
+            let counts = dispatch!(abs_dist_counts(&xs, &ys, &line, &mut absd, limit, &edges));
+            if let Some(m) = median_kept(&absd, limit, &edges, counts, &mut buf) {
+                let new_sigma = (1.4826 * m).max(cfg.min_sigma);
+                scale_settled = (new_sigma - sigma).abs() <= SCALE_SETTLED * sigma;
+                sigma = new_sigma;
+                guess = m;
+            }
         }
         if dang < cfg.tolerance && dc < cfg.tolerance * 1e3 {
             converged = true;
