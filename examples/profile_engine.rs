@@ -49,6 +49,21 @@ fn main() {
         .first()
         .map(String::as_str)
         .unwrap_or("tests/fixtures/paper-front-s0.json");
+    if args.get(1).map(String::as_str) == Some("validate") {
+        let body = load(path);
+        let req: LocateRequest = api::decode_json(&body).unwrap();
+        let scan: engine::Scan = req.scan.clone().unwrap().into();
+        let limits = engine::ScanLimits::default();
+        let mut t = Vec::new();
+        for _ in 0..2000 {
+            let s = Instant::now();
+            std::hint::black_box(std::hint::black_box(&scan).validate(&limits)).ok();
+            t.push(s.elapsed().as_secs_f64());
+        }
+        t.sort_by(|a, b| a.total_cmp(b));
+        println!("Scan::validate {path}: median {:.1} us", t[1000] * 1e6);
+        return;
+    }
     let method = match args.get(1).map(String::as_str) {
         Some("paper") => Method::Paper,
         _ => Method::Fit,

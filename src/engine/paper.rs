@@ -81,20 +81,31 @@ fn resample(
     nodes: &[f64],
 ) -> Option<Vec<f64>> {
     let r = &scan.rotations[rot];
-    let mut pts: Vec<(f64, f64, usize)> = (0..r.len())
-        .filter_map(|i| {
-            let a = r.angle_deg[i];
-            (a >= lo - margin && a <= hi + margin).then_some(())?;
-            r.range(i).map(|d| (a, d, i))
-        })
-        .collect();
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
-    pts.dedup_by(|b, a| a.0 == b.0);
-    if pts.len() < 4 {
+    let (a0, a1) = (lo - margin, hi + margin);
+    let ang = &r.angle_deg;
+    let (x, y): (Vec<f64>, Vec<f64>) = if ang.windows(2).all(|w| w[0] < w[1]) {
+        // Strictly increasing (a scanner's usual order): the window is one
+        // run, found by binary search, with nothing to sort or merge.
+        let p0 = ang.partition_point(|&a| a < a0);
+        let p1 = ang.partition_point(|&a| a <= a1).max(p0);
+        (p0..p1)
+            .filter_map(|i| r.range(i).map(|d| (ang[i], d)))
+            .unzip()
+    } else {
+        let mut pts: Vec<(f64, f64, usize)> = (0..r.len())
+            .filter_map(|i| {
+                let a = ang[i];
+                (a >= a0 && a <= a1).then_some(())?;
+                r.range(i).map(|d| (a, d, i))
+            })
+            .collect();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
+        pts.dedup_by(|b, a| a.0 == b.0);
+        pts.iter().map(|p| (p.0, p.1)).unzip()
+    };
+    if x.len() < 4 {
         return None;
     }
-    let x: Vec<f64> = pts.iter().map(|p| p.0).collect();
-    let y: Vec<f64> = pts.iter().map(|p| p.1).collect();
     let s = CubicSpline::not_a_knot(&x, &y).ok()?;
     let mut out = Vec::with_capacity(nodes.len());
     s.eval_sorted(nodes, &mut out);
