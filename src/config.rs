@@ -25,6 +25,9 @@ pub struct Config {
     pub http: Http,
     /// Keep a copy of an inline scan with each stored result.
     pub results_store_inline_scans: bool,
+    /// Wait for each recorded result's commit to reach the disk (see
+    /// `storage::StorageOptions::results_fsync`). Off by default.
+    pub results_fsync: bool,
     /// The console's banner shows below this confidence.
     pub low_confidence: f64,
 }
@@ -158,6 +161,7 @@ impl Default for Config {
             auth: Auth::default(),
             http: Http::default(),
             results_store_inline_scans: true,
+            results_fsync: false,
             low_confidence: 0.9,
         }
     }

@@ -81,6 +81,7 @@ pub struct FileHttp {
 pub struct FileResults {
     pub retention_days: Option<u64>,
     pub store_inline_scans: Option<bool>,
+    pub fsync: Option<bool>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -203,6 +204,7 @@ pub fn load(file: Option<&Path>, o: &Overrides) -> Result<Config, ConfigError> {
         c.retention.results = keep;
     }
     c.results_store_inline_scans = f.results.store_inline_scans.unwrap_or(true);
+    c.results_fsync = f.results.fsync.unwrap_or(false);
     if let Some(v) = f.console.low_confidence {
         c.low_confidence = v;
     }

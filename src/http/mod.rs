@@ -82,9 +82,21 @@ pub enum StartError {
 pub async fn open_storage(
     config: &Config,
 ) -> Result<Arc<dyn Storage>, crate::storage::StorageError> {
+    let options = crate::storage::StorageOptions {
+        results_fsync: config.results_fsync,
+        ..Default::default()
+    };
     Ok(match &config.database_url {
-        Some(url) => Arc::new(crate::storage::PgStorage::connect(url).await?),
-        None => Arc::new(crate::storage::SqliteStorage::open(&config.data_dir).await?),
+        Some(url) => Arc::new(
+            crate::storage::PgStorage::connect_with(
+                url.parse().map_err(crate::storage::StorageError::from)?,
+                options,
+            )
+            .await?,
+        ),
+        None => {
+            Arc::new(crate::storage::SqliteStorage::open_with(&config.data_dir, options).await?)
+        }
     })
 }
 

@@ -425,6 +425,13 @@ pub struct StorageOptions {
     pub max_connections: u32,
     /// How long a call waits for a free connection before failing.
     pub acquire_timeout: Duration,
+    /// Whether a recorded result waits for its commit to reach the disk.
+    /// Off (the default), a result is committed without waiting for the
+    /// fsync (SQLite: `synchronous = NORMAL` in WAL mode; PostgreSQL:
+    /// `synchronous_commit = off` for that transaction): it survives the
+    /// process being killed, while an OS crash or power loss can drop the
+    /// last results. Jobs, captures and idempotency keys always wait.
+    pub results_fsync: bool,
 }
 
 impl Default for StorageOptions {
@@ -433,6 +440,7 @@ impl Default for StorageOptions {
             clock: Arc::new(SystemClock),
             max_connections: 8,
             acquire_timeout: Duration::from_secs(30),
+            results_fsync: false,
         }
     }
 }

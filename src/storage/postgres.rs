@@ -61,6 +61,7 @@ const GET_KEY_FOR_UPDATE: &str =
 pub struct PgStorage {
     pool: PgPool,
     clock: Arc<dyn Clock>,
+    results_fsync: bool,
 }
 
 enum Reservation {
@@ -90,6 +91,7 @@ impl PgStorage {
         Ok(PgStorage {
             pool,
             clock: options.clock,
+            results_fsync: options.results_fsync,
         })
     }
 
@@ -361,7 +363,7 @@ impl Storage for PgStorage {
     async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
         let r = prepare_result(result, self.now_us())?;
         let m = &r.meta;
-        sqlx::query(sql::INSERT_RESULT)
+        let insert = sqlx::query(sql::INSERT_RESULT)
             .bind(&m.id)
             .bind(to_us(m.created_at))
             .bind(&m.source)
@@ -374,9 +376,18 @@ impl Storage for PgStorage {
             .bind(r.total_us)
             .bind(&r.request)
             .bind(r.scan)
-            .bind(&r.response)
-            .execute(&self.pool)
-            .await?;
+            .bind(&r.response);
+        if self.results_fsync {
+            insert.execute(&self.pool).await?;
+        } else {
+            // Only this transaction skips waiting for the WAL flush (see StorageOptions).
+            let mut tx = self.pool.begin().await?;
+            sqlx::query("SET LOCAL synchronous_commit = off")
+                .execute(&mut *tx)
+                .await?;
+            insert.execute(&mut *tx).await?;
+            tx.commit().await?;
+        }
         Ok(r.meta)
     }
 

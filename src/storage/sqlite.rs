@@ -37,6 +37,7 @@ pub struct SqliteStorage {
     reader: SqlitePool,
     clock: Arc<dyn Clock>,
     path: PathBuf,
+    results_fsync: bool,
 }
 
 /// What reserving an idempotency key gave.
@@ -87,6 +88,7 @@ impl SqliteStorage {
             reader,
             clock: options.clock,
             path,
+            results_fsync: options.results_fsync,
         })
     }
 
@@ -358,7 +360,7 @@ impl Storage for SqliteStorage {
     async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
         let r = prepare_result(result, self.now_us())?;
         let m = &r.meta;
-        sqlx::query(sql::INSERT_RESULT)
+        let insert = sqlx::query(sql::INSERT_RESULT)
             .bind(&m.id)
             .bind(to_us(m.created_at))
             .bind(&m.source)
@@ -371,9 +373,27 @@ impl Storage for SqliteStorage {
             .bind(r.total_us)
             .bind(&r.request)
             .bind(r.scan)
-            .bind(&r.response)
-            .execute(&self.writer)
-            .await?;
+            .bind(&r.response);
+        if self.results_fsync {
+            insert.execute(&self.writer).await?;
+        } else {
+            // The single writer connection, held for the three statements:
+            // only this commit skips the fsync (see StorageOptions).
+            let mut conn = self.writer.acquire().await?;
+            sqlx::query("PRAGMA synchronous = NORMAL")
+                .execute(&mut *conn)
+                .await?;
+            let done = insert.execute(&mut *conn).await;
+            let restored = sqlx::query("PRAGMA synchronous = FULL")
+                .execute(&mut *conn)
+                .await;
+            if restored.is_err() {
+                // never hand the connection back less durable than it came
+                conn.close_on_drop();
+            }
+            done?;
+            restored?;
+        }
         Ok(r.meta)
     }
 
