@@ -11,6 +11,7 @@ use utoipa::ToSchema;
 pub enum Kind {
     InvalidJson,
     InvalidCapture,
+    InvalidParameter,
     UnsupportedMediaType,
     ValidationFailed,
     PortNotFound,
@@ -30,9 +31,10 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 18] = [
+    pub const ALL: [Kind; 19] = [
         Kind::InvalidJson,
         Kind::InvalidCapture,
+        Kind::InvalidParameter,
         Kind::UnsupportedMediaType,
         Kind::ValidationFailed,
         Kind::PortNotFound,
@@ -55,6 +57,7 @@ impl Kind {
         match self {
             Kind::InvalidJson => "invalid-json",
             Kind::InvalidCapture => "invalid-capture",
+            Kind::InvalidParameter => "invalid-parameter",
             Kind::UnsupportedMediaType => "unsupported-media-type",
             Kind::ValidationFailed => "validation-failed",
             Kind::PortNotFound => "port-not-found",
@@ -80,7 +83,7 @@ impl Kind {
 
     pub fn status(self) -> u16 {
         match self {
-            Kind::InvalidJson | Kind::InvalidCapture => 400,
+            Kind::InvalidJson | Kind::InvalidCapture | Kind::InvalidParameter => 400,
             Kind::UnsupportedMediaType => 415,
             Kind::ValidationFailed
             | Kind::PortNotFound
@@ -103,6 +106,7 @@ impl Kind {
         match self {
             Kind::InvalidJson => "The body is not valid JSON for this request",
             Kind::InvalidCapture => "The capture text could not be parsed",
+            Kind::InvalidParameter => "A query or path parameter could not be decoded",
             Kind::UnsupportedMediaType => "Unsupported content type",
             Kind::ValidationFailed => "The request is well-formed but a value is invalid",
             Kind::PortNotFound => "No port found",
@@ -126,6 +130,7 @@ impl Kind {
         match self {
             Kind::InvalidJson => "The body could not be decoded: bad syntax, a wrong type, a missing or an unknown field. `pointer` names the field.",
             Kind::InvalidCapture => "A CSV, ultra_simple or rosbridge body has a malformed line: `line` and `column` name it.",
+            Kind::InvalidParameter => "A query or path parameter has the wrong type, is unknown, repeated or missing. `parameter` names it and `pointer` is `/<name>`.",
             Kind::UnsupportedMediaType => "Send application/json (or text/csv where a route says so).",
             Kind::ValidationFailed => "A value is out of range or inconsistent (NaN, lengths that differ, an angle outside [0, 360], a negative distance). `pointer` names it.",
             Kind::PortNotFound => "The scan holds no port, or none wholly inside the scanned heights and window. The arm must not move. `reason` says why.",
@@ -146,6 +151,27 @@ impl Kind {
     }
 }
 
+/// Every problem type portloc answers with, as an enum of `/problems/<slug>`.
+fn problem_type_schema() -> utoipa::openapi::Object {
+    use utoipa::openapi::{ObjectBuilder, Type};
+    let slugs: Vec<String> = Kind::ALL
+        .iter()
+        .map(|k| format!("/problems/{}", k.slug()))
+        .collect();
+    let listing: Vec<String> = Kind::ALL
+        .iter()
+        .map(|k| format!("`{}` ({}): {}", k.slug(), k.status(), k.title()))
+        .collect();
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(slugs))
+        .description(Some(format!(
+            "A stable URI reference `/problems/<slug>`; GET it for a description. The problem types: {}.",
+            listing.join("; ")
+        )))
+        .build()
+}
+
 /// A field error inside a problem.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FieldError {
@@ -157,15 +183,20 @@ pub struct FieldError {
 /// RFC 9457 problem details.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Problem {
-    /// A stable URI reference: `/problems/<slug>`.
+    /// A stable URI reference: `/problems/<slug>`, described at that path.
     #[serde(rename = "type")]
+    #[schema(schema_with = problem_type_schema)]
     pub type_: String,
     pub title: String,
     pub status: u16,
     pub detail: String,
-    /// JSON pointer to the offending field, when there is one.
+    /// JSON pointer to the offending field, when there is one: into the body,
+    /// or `/<name>` for a query or path parameter (then also in `parameter`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub pointer: Option<String>,
+    /// The query or path parameter at fault, when the problem is about one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parameter: Option<String>,
     #[serde(skip_serializing_if = "Vec::is_empty", default)]
     pub errors: Vec<FieldError>,
     /// For port-not-found: a machine-readable reason.
@@ -195,6 +226,7 @@ impl Problem {
             status: kind.status(),
             detail: detail.into(),
             pointer: None,
+            parameter: None,
             errors: Vec::new(),
             reason: None,
             line: None,
@@ -214,6 +246,15 @@ impl Problem {
             detail,
         });
         p.pointer = Some(pointer);
+        p
+    }
+
+    /// A problem with the query or path parameter `name`: pointer `/<name>`.
+    pub fn param(kind: Kind, name: &str, detail: impl Into<String>) -> Self {
+        let detail = detail.into();
+        let mut p = Problem::at(kind, pointer(&[name]), detail.clone());
+        p.detail = format!("parameter {name}: {detail}");
+        p.parameter = Some(name.to_string());
         p
     }
 

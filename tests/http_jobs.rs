@@ -208,7 +208,7 @@ async fn not_found_is_a_position_result_and_bad_jobs_are_refused() {
         (json!({"positions": [{"label": "a"}]}), 422, "/positions/0"),
         (
             json!({"positions": [{"label": "a", "capture_id": "cap_missing"}]}),
-            404,
+            422,
             "/positions/0/capture_id",
         ),
         (

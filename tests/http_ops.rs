@@ -199,3 +199,151 @@ fn bad_config_exits_2_with_a_clear_message() {
         "{text}"
     );
 }
+
+#[tokio::test]
+async fn query_and_path_rejections_are_problems_naming_the_parameter() {
+    let app = spawn_app().await;
+    let cases = [
+        ("GET", "/v1/captures?limit=abc", 400, "limit"),
+        ("GET", "/v1/captures?bogus=1", 400, "bogus"),
+        ("GET", "/v1/captures?status=queued", 400, "status"),
+        ("GET", "/v1/jobs?limit=1&limit=2", 400, "limit"),
+        ("GET", "/v1/jobs?limit=-3", 400, "limit"),
+        ("GET", "/v1/results?limit=x", 400, "limit"),
+        ("GET", "/v1/results/res_x/plot.svg?layer=-1", 400, "layer"),
+        ("GET", "/v1/captures/%FF", 400, "id"),
+        ("GET", "/v1/jobs/%C3%28", 400, "id"),
+        ("GET", "/problems/%FF", 400, "slug"),
+        ("POST", "/v1/captures/cap_x/layers", 400, "z_mm"),
+        ("POST", "/v1/captures/cap_x/layers?z_mm=abc", 400, "z_mm"),
+        ("POST", "/v1/captures?x_mm=nope", 400, "x_mm"),
+        ("GET", "/v1/captures?limit=0", 422, "limit"),
+        ("GET", "/v1/jobs?status=bogus", 422, "status"),
+        ("GET", "/v1/results?since=yesterday", 422, "since"),
+    ];
+    for (method, url, status, param) in cases {
+        let m = reqwest::Method::from_bytes(method.as_bytes()).unwrap();
+        let r = app
+            .client
+            .request(m, app.url(url))
+            .header("content-type", "text/plain")
+            .body("S  theta: 1.0 Dist: 00412.50 Q: 47\n")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), status, "{method} {url}");
+        assert_eq!(
+            r.headers().get("content-type").unwrap(),
+            "application/problem+json",
+            "{method} {url}"
+        );
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["parameter"], param, "{method} {url}: {v}");
+        assert_eq!(v["pointer"], format!("/{param}"), "{method} {url}: {v}");
+        assert_eq!(v["errors"][0]["pointer"], format!("/{param}"), "{v}");
+        if status == 400 {
+            assert_eq!(v["type"], "/problems/invalid-parameter", "{v}");
+        }
+    }
+}
+
+/// Every problem type is in the spec (the enum of Problem.type) and is
+/// described at its path; every error response of every operation is a
+/// problem+json Problem (but /readyz's 503, its readiness body).
+#[tokio::test]
+async fn every_problem_type_and_error_response_is_in_the_spec() {
+    let app = spawn_app().await;
+    let spec: Value = serde_json::from_slice(
+        &std::fs::read(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let listed: Vec<&str> = spec["components"]["schemas"]["Problem"]["properties"]["type"]["enum"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    let kinds: Vec<String> = portloc::problem::Kind::ALL
+        .iter()
+        .map(|k| format!("/problems/{}", k.slug()))
+        .collect();
+    assert_eq!(listed, kinds);
+    for k in portloc::problem::Kind::ALL {
+        let v: Value = app
+            .client
+            .get(app.url(&format!("/problems/{}", k.slug())))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(v["status"], k.status(), "{v}");
+    }
+    let mut errors = 0;
+    for (path, ops) in spec["paths"].as_object().unwrap() {
+        for (method, op) in ops.as_object().unwrap() {
+            let responses = op["responses"].as_object().unwrap();
+            if path != "/healthz" {
+                assert!(responses.contains_key("408"), "{method} {path}: 408");
+            }
+            for (status, resp) in responses {
+                if status.starts_with('2') || (path == "/readyz" && status == "503") {
+                    continue;
+                }
+                let content = resp["content"].as_object().unwrap();
+                assert_eq!(
+                    content.keys().collect::<Vec<_>>(),
+                    ["application/problem+json"],
+                    "{method} {path} {status}"
+                );
+                assert_eq!(
+                    content["application/problem+json"]["schema"]["$ref"],
+                    "#/components/schemas/Problem"
+                );
+                if status == "429" || status == "503" {
+                    assert!(
+                        resp["headers"].get("retry-after").is_some(),
+                        "{method} {path} {status}: Retry-After"
+                    );
+                }
+                errors += 1;
+            }
+            let open = path == "/healthz" || path == "/readyz" || path == "/problems/{slug}";
+            assert_eq!(responses.contains_key("401"), !open, "{method} {path}: 401");
+            if method != "get" {
+                assert!(responses.contains_key("403"), "{method} {path}: 403");
+            }
+            if op.get("requestBody").is_some() {
+                assert!(responses.contains_key("413") && responses.contains_key("415"));
+            }
+        }
+    }
+    println!("error responses documented: {errors}");
+}
+
+#[tokio::test]
+async fn an_unsupported_content_encoding_is_a_415_problem() {
+    let app = spawn_app().await;
+    for path in ["/v1/locate", "/v1/captures", "/v1/jobs"] {
+        let r = app
+            .client
+            .post(app.url(path))
+            .header("content-type", "application/json")
+            .header("content-encoding", "br")
+            .body("{}")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 415, "{path}");
+        assert_eq!(
+            r.headers().get("content-type").unwrap(),
+            "application/problem+json"
+        );
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["type"], "/problems/unsupported-media-type", "{v}");
+    }
+}

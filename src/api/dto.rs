@@ -422,3 +422,381 @@ impl From<&engine::Scan> for ScanDto {
         }
     }
 }
+
+// ---------------------------------------------------------------------------
+// Jobs, results and the ops routes: response DTOs. The job document is built
+// by the job runner (`jobs::job_json`, also the callback body); the HTTP
+// adapter decodes it into `JobOut`, so what is served is what is declared.
+
+/// A job's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatusDto {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+/// How one position of a job ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionStatusDto {
+    /// Located: `result` holds the port.
+    Succeeded,
+    /// No port (port-not-found or reference-not-found): `error` says why.
+    NotFound,
+    /// The position could not be located: `error` says why.
+    Failed,
+}
+
+/// An error recorded in a job: a position's problem (`type`
+/// `/problems/<slug>`, the problem a locate would answer) or one the job
+/// runner records itself (`type` `urn:portloc:job-error:<kind>` with kind
+/// `transient`, `lease-expired`, `invalid-request` or `internal`; these have
+/// no `status`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobErrorDto {
+    /// `/problems/<slug>` or `urn:portloc:job-error:<kind>`.
+    #[serde(rename = "type")]
+    pub type_: String,
+    pub title: String,
+    pub detail: String,
+    /// The HTTP status a locate would have answered (problems only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub status: Option<u16>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pointer: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parameter: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub errors: Vec<crate::problem::FieldError>,
+    /// For port-not-found: a machine-readable reason.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub column: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instance: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retry_after_s: Option<u64>,
+    /// For a transient failure: the index of the position that failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<usize>,
+}
+
+/// One position of a job, as it ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobPositionOut {
+    pub label: String,
+    pub status: PositionStatusDto,
+    /// The port (status `succeeded`), with the stored result's id.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<LocateResponse>,
+    /// Why there is no port (status `not_found` or `failed`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<JobErrorDto>,
+}
+
+/// The positions' centres fused (inverse-covariance weighted).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FusedDto {
+    pub center_mm: Point3,
+    /// 1-sigma of the fused centre along its worst in-plane axis (mm).
+    pub uncertainty_mm: f64,
+    /// P(|true centre - center_mm| <= tolerance_mm).
+    pub confidence: f64,
+    pub positions_used: usize,
+}
+
+/// One position's error against `truth_mm`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PositionErrorDto {
+    pub label: String,
+    /// v_i: the error in the port plane (mm).
+    pub error_mm: f64,
+    /// The 3D distance to the truth (mm).
+    pub error_3d_mm: f64,
+}
+
+/// The paper's error figures (eq. 11-13, v_i in the port plane), given `truth_mm`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobMetricsDto {
+    pub mae_mm: f64,
+    pub mse_mm2: f64,
+    pub rmse_mm: f64,
+    pub rmse_3d_mm: f64,
+    pub per_position: Vec<PositionErrorDto>,
+}
+
+/// Delivery state of a job's completion callback.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum CallbackStatusDto {
+    None,
+    Pending,
+    Delivered,
+    Failed,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CallbackDto {
+    pub url: String,
+    pub status: CallbackStatusDto,
+    pub attempts: u32,
+    #[schema(required = true)]
+    pub last_error: Option<String>,
+}
+
+/// A job: its state, each position's result, the fused centre and, given
+/// the truth, the paper's error figures. Also the body of its callback.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobOut {
+    pub id: String,
+    pub status: JobStatusDto,
+    /// Times the job was claimed by a worker.
+    pub attempts: u32,
+    pub max_attempts: u32,
+    /// RFC 3339.
+    pub created_at: String,
+    #[schema(required = true)]
+    pub started_at: Option<String>,
+    #[schema(required = true)]
+    pub finished_at: Option<String>,
+    pub cancel_requested: bool,
+    /// The worker holding the job's lease, if any.
+    #[schema(required = true)]
+    pub worker: Option<String>,
+    /// The positions located so far, in request order.
+    pub positions: Vec<JobPositionOut>,
+    #[schema(required = true)]
+    pub fused: Option<FusedDto>,
+    #[schema(required = true)]
+    pub metrics: Option<JobMetricsDto>,
+    /// Why the job failed (status `failed`).
+    #[schema(required = true)]
+    pub error: Option<JobErrorDto>,
+    /// The callback's delivery, when the job has a `callback_url`.
+    #[schema(required = true)]
+    pub callback: Option<CallbackDto>,
+}
+
+/// A page of jobs, newest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobList {
+    pub items: Vec<JobOut>,
+    /// Give it as `cursor` for the next page; null on the last.
+    #[schema(required = true)]
+    pub next_cursor: Option<String>,
+}
+
+/// `202`/`200` of `POST /v1/jobs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobAccepted {
+    pub id: String,
+    pub status: JobStatusDto,
+}
+
+/// Where a result came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ResultSourceDto {
+    /// `POST /v1/locate`.
+    Locate,
+    /// A position of a job.
+    Job,
+}
+
+/// How a locate ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ResultOutcomeDto {
+    Found,
+    NotFound,
+    Error,
+}
+
+/// A stored result's metadata.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ResultMetaDto {
+    pub id: String,
+    /// RFC 3339.
+    pub created_at: String,
+    pub source: ResultSourceDto,
+    #[schema(required = true)]
+    pub job_id: Option<String>,
+    #[schema(required = true)]
+    pub position_label: Option<String>,
+    #[schema(required = true)]
+    pub capture_id: Option<String>,
+    pub outcome: ResultOutcomeDto,
+    /// The located port's confidence (outcome `found`).
+    #[schema(required = true)]
+    pub confidence: Option<f64>,
+    /// Time in the engine (µs, outcome `found`).
+    #[schema(required = true)]
+    pub engine_us: Option<u64>,
+    /// Time of the whole locate (µs).
+    #[schema(required = true)]
+    pub total_us: Option<u64>,
+}
+
+/// A page of results, newest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ResultList {
+    pub items: Vec<ResultMetaDto>,
+    /// Give it as `cursor` for the next page; null on the last.
+    #[schema(required = true)]
+    pub next_cursor: Option<String>,
+}
+
+/// The position of a job a result belongs to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ResultPositionDto {
+    #[schema(required = true)]
+    pub label: Option<String>,
+    #[schema(required = true)]
+    pub capture_id: Option<String>,
+    /// Its index in the job's `positions`.
+    pub index: usize,
+}
+
+/// The request of a recorded locate without its scan: the options of a
+/// `POST /v1/locate` (and its `capture_id`), or, for a job's position, the
+/// job's options, `truth_mm`, `callback_url` and the `position`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, ToSchema)]
+pub struct ResultRequestDto {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capture_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<MethodDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub port: Option<PortDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<ReferenceDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance_mm: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperOptionsDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth_mm: Option<Point3>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub callback_url: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<ResultPositionDto>,
+}
+
+/// What a recorded locate answered: the port, or the problem.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum ResultResponseDto {
+    Located(LocateResponse),
+    Problem(crate::problem::Problem),
+}
+
+/// One result: its metadata, the request's parameters (without the scan),
+/// the answer and whether the scan is stored (for the plot).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ResultOut {
+    #[serde(flatten)]
+    pub meta: ResultMetaDto,
+    pub request: ResultRequestDto,
+    pub response: ResultResponseDto,
+    pub scan_stored: bool,
+}
+
+/// Overall readiness.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ReadinessStatusDto {
+    Ready,
+    Degraded,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReadinessStorageDto {
+    /// `sqlite` or `postgres`.
+    pub backend: String,
+    pub ok: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReadinessWorkersDto {
+    /// Positions being located by this process's workers.
+    pub running: u64,
+}
+
+/// `GET /readyz`: 200 when ready, 503 (same body) when degraded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Readiness {
+    pub status: ReadinessStatusDto,
+    pub storage: ReadinessStorageDto,
+    pub workers: ReadinessWorkersDto,
+    /// Inline locates work whatever the storage: always `ok`.
+    pub locate: String,
+}
+
+/// `GET /problems/{slug}`: what a problem type means.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ProblemTypeDoc {
+    /// `/problems/<slug>`.
+    #[serde(rename = "type")]
+    pub type_: String,
+    pub title: String,
+    /// The HTTP status it comes with.
+    pub status: u16,
+    pub description: String,
+}
+
+/// The rosbridge envelope of a published message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum RosbridgeOpDto {
+    Publish,
+}
+
+/// A ROS `sensor_msgs/LaserScan` (SI units: radians, metres). Other fields
+/// of the message (`header`, `angle_max`, `time_increment`, `scan_time`) are
+/// accepted and ignored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LaserScanDto {
+    pub angle_min: f64,
+    pub angle_increment: f64,
+    pub range_min: f64,
+    pub range_max: f64,
+    /// Metres; null, non-finite or outside [range_min, range_max]: no return.
+    pub ranges: Vec<Option<f64>>,
+    /// Become the quality (rounded, clamped to 0..=65535); absent, null or
+    /// empty: no quality.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intensities: Option<Vec<f64>>,
+}
+
+/// `POST /v1/captures/{id}/layers` as `application/json`: one or more
+/// rosbridge messages, concatenated (one rotation each).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RosbridgeMessageDto {
+    pub op: RosbridgeOpDto,
+    /// The topic (ignored).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topic: Option<String>,
+    pub msg: LaserScanDto,
+}
+
+impl From<crate::storage::JobStatus> for JobStatusDto {
+    fn from(s: crate::storage::JobStatus) -> Self {
+        use crate::storage::JobStatus as S;
+        match s {
+            S::Queued => JobStatusDto::Queued,
+            S::Running => JobStatusDto::Running,
+            S::Succeeded => JobStatusDto::Succeeded,
+            S::Failed => JobStatusDto::Failed,
+            S::Cancelled => JobStatusDto::Cancelled,
+        }
+    }
+}

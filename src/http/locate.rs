@@ -18,13 +18,23 @@ pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<
             format!("the body exceeds the limit of {limit} bytes"),
         )
     };
+    // gzip was decoded (and its header removed) by the decompression layer,
+    // which passes any other encoding through to be refused here
+    if let Some(enc) = headers.get(header::CONTENT_ENCODING) {
+        let e = enc.to_str().unwrap_or("").trim().to_ascii_lowercase();
+        if !e.is_empty() && e != "identity" {
+            return Err(Problem::new(
+                Kind::UnsupportedMediaType,
+                format!("Content-Encoding {e:?} is not supported: send gzip or none"),
+            ));
+        }
+    }
     if let Some(len) = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok())
     {
-        let gz = headers.get(header::CONTENT_ENCODING).is_some();
-        if !gz && len > limit as u64 {
+        if len > limit as u64 {
             return Err(too_large());
         }
     }

@@ -1,6 +1,7 @@
 //! The HTTP adapter (axum): routing, body limits, problem responses,
 //! request ids, compression, timeouts. Thin: the work is in `api` and `engine`.
 
+mod extract;
 mod locate;
 pub mod openapi;
 mod problem_response;
@@ -11,7 +12,7 @@ use crate::config::Config;
 use crate::jobs::{JobRunner, JobRunnerConfig, JobStats, JobWaker};
 use crate::problem::{Kind, Problem};
 use crate::storage::Storage;
-use axum::extract::{Path, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -444,7 +445,11 @@ pub fn router(state: AppState) -> Router {
     }
     app.layer(middleware::from_fn(problem_instance_mw))
         .layer(CompressionLayer::new().gzip(true))
-        .layer(RequestDecompressionLayer::new().gzip(true))
+        .layer(
+            RequestDecompressionLayer::new()
+                .gzip(true)
+                .pass_through_unaccepted(true), // read_body answers the 415 problem
+        )
         .layer(
             TraceLayer::new_for_http().make_span_with(|req: &axum::http::Request<axum::body::Body>| {
                 let id = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("-");
@@ -461,8 +466,8 @@ async fn healthz() -> &'static str {
 }
 
 #[utoipa::path(get, path = "/readyz", tag = "ops", security(()), responses(
-    (status = 200, description = "Ready: storage and workers up", body = serde_json::Value),
-    (status = 503, description = "Not ready; locate with an inline scan may still work", body = serde_json::Value)))]
+    (status = 200, description = "Ready: storage and workers up", body = crate::api::dto::Readiness),
+    (status = 503, description = "Not ready; locate with an inline scan may still work", body = crate::api::dto::Readiness)))]
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = tokio::time::timeout(std::time::Duration::from_secs(2), state.storage.ping()).await;
     let db_ok = matches!(db, Ok(Ok(())));
@@ -538,9 +543,9 @@ async fn info(State(state): State<AppState>) -> Json<Info> {
 }
 
 #[utoipa::path(get, path = "/problems/{slug}", tag = "ops", security(()), params(("slug" = String, Path, description = "A problem type's slug")),
-    responses((status = 200, description = "What a problem type means", body = serde_json::Value),
+    responses((status = 200, description = "What a problem type means", body = crate::api::dto::ProblemTypeDoc),
               (status = 404, description = "No such problem type", body = Problem, content_type = "application/problem+json")))]
-async fn problem_doc(Path(slug): Path<String>) -> Response {
+async fn problem_doc(extract::ProblemPath(slug): extract::ProblemPath<String>) -> Response {
     match Kind::from_slug(&slug) {
         Some(k) => Json(serde_json::json!({
             "type": format!("/problems/{}", k.slug()), "title": k.title(), "status": k.status(), "description": k.describe()
@@ -550,7 +555,7 @@ async fn problem_doc(Path(slug): Path<String>) -> Response {
     }
 }
 
-#[utoipa::path(get, path = "/openapi.json", tag = "ops", responses((status = 200, description = "This OpenAPI document", body = serde_json::Value)))]
+#[utoipa::path(get, path = "/openapi.json", tag = "ops", responses((status = 200, description = "This OpenAPI document", body = Object)))]
 async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
     Json(openapi::ApiDoc::openapi())
 }

@@ -2,6 +2,11 @@
 
 use crate::api::dto::*;
 use crate::problem::{FieldError, Problem};
+use utoipa::openapi::content::ContentBuilder;
+use utoipa::openapi::header::{Header, HeaderBuilder};
+use utoipa::openapi::path::{Operation, ParameterIn};
+use utoipa::openapi::response::{Response, ResponseBuilder};
+use utoipa::openapi::{ObjectBuilder, Ref, RefOr, Type};
 use utoipa::OpenApi;
 
 #[derive(OpenApi)]
@@ -11,9 +16,12 @@ use utoipa::OpenApi;
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
         Point3, EdgePointDto, PaperOptionsDto, ScreeningDto, YawLayerDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
-        Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, super::store::JobAccepted
+        Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, JobAccepted,
+        JobStatusDto, PositionStatusDto, JobErrorDto, JobPositionOut, FusedDto, PositionErrorDto, JobMetricsDto, CallbackStatusDto, CallbackDto, JobOut, JobList,
+        ResultSourceDto, ResultOutcomeDto, ResultMetaDto, ResultList, ResultResponseDto, ResultPositionDto, ResultRequestDto, ResultOut,
+        ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto, Readiness, ProblemTypeDoc, RosbridgeOpDto, LaserScanDto, RosbridgeMessageDto
     )),
-    modifiers(&SecurityAddon),
+    modifiers(&SecurityAddon, &CommonResponses),
     tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "results", description = "Every locate, kept, plotted"), (name = "ops", description = "Health, readiness, info, docs"))
 )]
 pub struct ApiDoc;
@@ -35,5 +43,178 @@ impl utoipa::Modify for SecurityAddon {
             "bearer",
             Vec::<String>::new(),
         )]);
+    }
+}
+
+/// The problems every route can answer, documented on every operation where
+/// they can happen (the middleware and extractors answer them, not the
+/// handlers): 400 for a query or path parameter that cannot be decoded, 401
+/// and 403 (bearer keys), 408 (request timeout), 413 and 415 (bodies), 500,
+/// and 503 for storage; `Retry-After` on 429, 503 and a 409 that may clear.
+struct CommonResponses;
+
+fn problem_response(description: &str, retry_after: bool, authenticate: bool) -> Response {
+    let mut b = ResponseBuilder::new().description(description).content(
+        "application/problem+json",
+        ContentBuilder::new()
+            .schema(Some(Ref::from_schema_name("Problem")))
+            .build(),
+    );
+    if retry_after {
+        b = b.header("retry-after", retry_after_header());
+    }
+    if authenticate {
+        b = b.header(
+            "www-authenticate",
+            HeaderBuilder::new()
+                .schema(ObjectBuilder::new().schema_type(Type::String))
+                .description(Some("`Bearer`"))
+                .build(),
+        );
+    }
+    b.build()
+}
+
+fn retry_after_header() -> Header {
+    HeaderBuilder::new()
+        .schema(
+            ObjectBuilder::new()
+                .schema_type(Type::Integer)
+                .minimum(Some(0)),
+        )
+        .description(Some(
+            "Seconds to wait before a retry (also `retry_after_s` in the problem)",
+        ))
+        .build()
+}
+
+/// Adds `status` unless the operation documents it already; then it appends
+/// `extra` to its description (when given) and the `Retry-After` header.
+fn add(op: &mut Operation, status: u16, description: &str, retry_after: bool, extra: Option<&str>) {
+    match op.responses.responses.get_mut(&status.to_string()) {
+        Some(RefOr::T(r)) => {
+            if let Some(x) = extra {
+                if !r.description.contains(x) {
+                    r.description = format!("{}; {x}", r.description);
+                }
+            }
+            if retry_after {
+                r.headers
+                    .entry("retry-after".into())
+                    .or_insert_with(retry_after_header);
+            }
+        }
+        Some(RefOr::Ref(_)) => {}
+        None => {
+            op.responses.responses.insert(
+                status.to_string(),
+                RefOr::T(problem_response(description, retry_after, status == 401)),
+            );
+        }
+    }
+}
+
+impl utoipa::Modify for CommonResponses {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        for (path, item) in api.paths.paths.iter_mut() {
+            let ops = [
+                ("get", item.get.as_mut()),
+                ("post", item.post.as_mut()),
+                ("delete", item.delete.as_mut()),
+            ];
+            for (method, op) in ops {
+                if let Some(op) = op {
+                    common(path, method, op);
+                }
+            }
+        }
+    }
+}
+
+fn common(path: &str, method: &str, op: &mut Operation) {
+    let open = op.security.as_ref().is_some_and(|reqs| {
+        reqs.iter().all(|r| {
+            serde_json::to_value(r)
+                .ok()
+                .and_then(|v| v.as_object().map(|o| o.is_empty()))
+                .unwrap_or(false)
+        })
+    });
+    let has_params = op.parameters.as_ref().is_some_and(|p| {
+        p.iter()
+            .any(|p| matches!(p.parameter_in, ParameterIn::Query | ParameterIn::Path))
+    });
+    if has_params {
+        add(
+            op,
+            400,
+            "A query or path parameter that cannot be decoded (/problems/invalid-parameter: `parameter` names it, `pointer` is /<name>)",
+            false,
+            Some("a query or path parameter that cannot be decoded (/problems/invalid-parameter: `parameter` names it)"),
+        );
+    }
+    if !open {
+        add(op, 401, "No or an unknown API key (/problems/unauthorized); only when the service runs with keys", false, None);
+        if method != "get" {
+            add(
+                op,
+                403,
+                "The key has the read scope; this needs write (/problems/forbidden)",
+                false,
+                None,
+            );
+        }
+    }
+    if path != "/healthz" {
+        add(
+            op,
+            408,
+            "No answer within the request timeout (/problems/timeout)",
+            false,
+            None,
+        );
+    }
+    if op.request_body.is_some() {
+        add(
+            op,
+            413,
+            "The body exceeds limits.max_body_bytes (/problems/payload-too-large)",
+            false,
+            None,
+        );
+        add(
+            op,
+            415,
+            "Unsupported content type, or a Content-Encoding other than gzip (/problems/unsupported-media-type)",
+            false,
+            Some("or a Content-Encoding other than gzip (/problems/unsupported-media-type)"),
+        );
+    }
+    if path.starts_with("/v1/") && path != "/v1/info" || path == "/problems/{slug}" {
+        add(op, 500, "Internal error: a bug, or stored data the service cannot read (/problems/internal); report it with the request id", false, None);
+    }
+    if path.starts_with("/v1/") && path != "/v1/info" {
+        add(
+            op,
+            503,
+            "Storage unavailable (/problems/storage-unavailable)",
+            true,
+            None,
+        );
+    }
+    if path == "/metrics" {
+        add(
+            op,
+            404,
+            "Metrics are off in this configuration (/problems/not-found)",
+            false,
+            None,
+        );
+    }
+    if op.responses.responses.contains_key("429") {
+        add(op, 429, "", true, None);
+    }
+    if path == "/v1/jobs" && method == "post" || path == "/v1/captures/{id}/layers" {
+        add(op, 409, "", true, None);
     }
 }

@@ -1,9 +1,10 @@
 //! Results (the audit trail of every locate), plots and the operator console.
 
+use super::extract::{ProblemPath, ProblemQuery};
 use super::{AppState, ProblemResponse};
 use crate::api::{self, dto::*};
 use crate::problem::{Kind, Problem};
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -21,18 +22,34 @@ fn rfc3339(t: time::OffsetDateTime) -> String {
         .unwrap_or_default()
 }
 
-fn meta_json(m: &crate::storage::ResultMeta) -> serde_json::Value {
-    serde_json::json!({
-        "id": m.id, "created_at": rfc3339(m.created_at), "source": m.source, "job_id": m.job_id,
-        "position_label": m.position_label, "capture_id": m.capture_id, "outcome": m.outcome,
-        "confidence": m.confidence, "engine_us": m.engine_us, "total_us": m.total_us,
-    })
+fn meta_dto(m: &crate::storage::ResultMeta) -> ResultMetaDto {
+    ResultMetaDto {
+        id: m.id.clone(),
+        created_at: rfc3339(m.created_at),
+        source: match m.source.as_str() {
+            "job" => ResultSourceDto::Job,
+            _ => ResultSourceDto::Locate,
+        },
+        job_id: m.job_id.clone(),
+        position_label: m.position_label.clone(),
+        capture_id: m.capture_id.clone(),
+        outcome: match m.outcome.as_str() {
+            "found" => ResultOutcomeDto::Found,
+            "not_found" => ResultOutcomeDto::NotFound,
+            _ => ResultOutcomeDto::Error,
+        },
+        confidence: m.confidence,
+        engine_us: m.engine_us,
+        total_us: m.total_us,
+    }
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ResultsQuery {
     /// 1..=1000, default 50.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     pub cursor: Option<String>,
     /// RFC 3339: only results at or after this time.
@@ -41,17 +58,20 @@ pub struct ResultsQuery {
 
 /// Results, newest first: every locate, direct or in a job.
 #[utoipa::path(get, path = "/v1/results", tag = "results", params(ResultsQuery),
-    responses((status = 200, description = "{items: [result metadata], next_cursor}", body = serde_json::Value),
+    responses((status = 200, description = "A page, newest first", body = ResultList),
               (status = 422, description = "Bad limit, cursor or since", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn list_results(State(st): State<AppState>, Query(q): Query<ResultsQuery>) -> Res {
+pub async fn list_results(
+    State(st): State<AppState>,
+    ProblemQuery(q): ProblemQuery<ResultsQuery>,
+) -> Res {
     let limit = match q.limit {
         None => 50,
         Some(l) if (1..=1000).contains(&l) => l,
         Some(_) => {
-            return Err(ProblemResponse(Problem::at(
+            return Err(ProblemResponse(Problem::param(
                 Kind::ValidationFailed,
-                "/limit",
+                "limit",
                 "must be 1..=1000",
             )))
         }
@@ -61,9 +81,9 @@ pub async fn list_results(State(st): State<AppState>, Query(q): Query<ResultsQue
         Some(s) => Some(
             time::OffsetDateTime::parse(s, &time::format_description::well_known::Rfc3339)
                 .map_err(|_| {
-                    ProblemResponse(Problem::at(
+                    ProblemResponse(Problem::param(
                         Kind::ValidationFailed,
-                        "/since",
+                        "since",
                         "must be an RFC 3339 time",
                     ))
                 })?,
@@ -74,30 +94,48 @@ pub async fn list_results(State(st): State<AppState>, Query(q): Query<ResultsQue
         .list_results(q.cursor.as_deref(), limit, since)
         .await
         .map_err(sp)?;
-    let items: Vec<serde_json::Value> = page.items.iter().map(meta_json).collect();
-    Ok(Json(serde_json::json!({"items": items, "next_cursor": page.next_cursor})).into_response())
+    Ok(Json(ResultList {
+        items: page.items.iter().map(meta_dto).collect(),
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
 }
 
 /// One result: its request parameters, the answer (or the problem) and timings.
 #[utoipa::path(get, path = "/v1/results/{id}", tag = "results", params(("id" = String, Path, description = "Result id")),
-    responses((status = 200, description = "The result", body = serde_json::Value),
+    responses((status = 200, description = "The result", body = ResultOut),
               (status = 404, description = "No such result", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn get_result(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn get_result(State(st): State<AppState>, ProblemPath(id): ProblemPath<String>) -> Res {
     let Some(r) = st.storage.get_result(&id).await.map_err(sp)? else {
         return Err(ProblemResponse(Problem::new(
             Kind::NotFound,
             format!("no result {id:?}"),
         )));
     };
-    let mut v = meta_json(&r.meta);
-    v["request"] = r.request;
-    v["response"] = r.response;
-    v["scan_stored"] = serde_json::json!(r.scan.is_some());
-    Ok(Json(v).into_response())
+    let response: ResultResponseDto = serde_json::from_value(r.response).map_err(|e| {
+        ProblemResponse(Problem::new(
+            Kind::Internal,
+            format!("result {id:?} holds an answer that cannot be represented: {e}"),
+        ))
+    })?;
+    let request: ResultRequestDto = serde_json::from_value(r.request).map_err(|e| {
+        ProblemResponse(Problem::new(
+            Kind::Internal,
+            format!("result {id:?} holds a request that cannot be represented: {e}"),
+        ))
+    })?;
+    Ok(Json(ResultOut {
+        meta: meta_dto(&r.meta),
+        request,
+        response,
+        scan_stored: r.scan.is_some(),
+    })
+    .into_response())
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct PlotQuery {
     /// The top view's layer: an index into the distinct heights, lowest first.
@@ -124,8 +162,8 @@ fn svg(body: String) -> Response {
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn result_plot(
     State(st): State<AppState>,
-    Path(id): Path<String>,
-    Query(q): Query<PlotQuery>,
+    ProblemPath(id): ProblemPath<String>,
+    ProblemQuery(q): ProblemQuery<PlotQuery>,
 ) -> Res {
     let Some(r) = st.storage.get_result(&id).await.map_err(sp)? else {
         return Err(ProblemResponse(Problem::new(
@@ -185,7 +223,7 @@ pub async fn result_plot(
     responses((status = 200, description = "SVG", body = String, content_type = "image/svg+xml"),
               (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn job_plot(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn job_plot(State(st): State<AppState>, ProblemPath(id): ProblemPath<String>) -> Res {
     let Some(j) = st.storage.get_job(&id).await.map_err(sp)? else {
         return Err(ProblemResponse(Problem::new(
             Kind::NotFound,

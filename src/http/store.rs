@@ -1,5 +1,6 @@
 //! Captures and jobs routes.
 
+use super::extract::{ProblemPath, ProblemQuery};
 use super::locate::{read_body, require_json};
 use super::{AppState, ProblemResponse};
 use crate::api::{self, dto::*, jobs::*};
@@ -7,7 +8,7 @@ use crate::engine;
 use crate::problem::{Kind, Problem};
 use crate::storage::{CaptureDeletion, Idempotency, JobStatus, NewCapture, NewJob};
 use axum::body::Body;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -50,6 +51,7 @@ impl From<crate::storage::CaptureMeta> for CaptureCreated {
 
 /// Query of a CSV capture: the sensor pose.
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CsvPose {
     pub x_mm: Option<f64>,
@@ -75,7 +77,7 @@ pub struct CsvPose {
     ))]
 pub async fn create_capture(
     State(st): State<AppState>,
-    Query(pose): Query<CsvPose>,
+    ProblemQuery(pose): ProblemQuery<CsvPose>,
     headers: HeaderMap,
     body: Body,
 ) -> Res {
@@ -92,9 +94,17 @@ pub async fn create_capture(
     let limits = st.config.limits.scan_limits();
     let scan_dto: ScanDto = if is_csv {
         let (Some(x), Some(y), Some(yaw)) = (pose.x_mm, pose.y_mm, pose.yaw_deg) else {
-            return Err(ProblemResponse(Problem::at(
+            let missing = [
+                ("x_mm", pose.x_mm),
+                ("y_mm", pose.y_mm),
+                ("yaw_deg", pose.yaw_deg),
+            ]
+            .into_iter()
+            .find(|(_, v)| v.is_none())
+            .map_or("x_mm", |(n, _)| n);
+            return Err(ProblemResponse(Problem::param(
                 Kind::ValidationFailed,
-                "/x_mm",
+                missing,
                 "a CSV capture needs x_mm, y_mm and yaw_deg in the query",
             )));
         };
@@ -151,7 +161,7 @@ pub struct CaptureOut {
     responses((status = 200, description = "The capture", body = CaptureOut),
               (status = 404, description = "No such capture", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn get_capture(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn get_capture(State(st): State<AppState>, ProblemPath(id): ProblemPath<String>) -> Res {
     let c = st.storage.get_capture(&id).await.map_err(sp)?;
     let Some(c) = c else {
         return Err(ProblemResponse(Problem::new(
@@ -168,29 +178,45 @@ pub async fn get_capture(State(st): State<AppState>, Path(id): Path<String>) -> 
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListQuery {
     /// 1..=1000, default 50.
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// From `next_cursor` of the previous page.
     pub cursor: Option<String>,
-    /// Jobs only: queued, running, succeeded, failed or cancelled.
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct JobListQuery {
+    /// 1..=1000, default 50.
+    #[param(minimum = 1, maximum = 1000)]
+    pub limit: Option<u32>,
+    /// From `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+    /// Only jobs in this state (another value: 422).
+    #[param(value_type = Option<JobStatusDto>)]
     pub status: Option<String>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct CaptureList {
     pub items: Vec<CaptureCreated>,
+    /// Give it as `cursor` for the next page; null on the last.
+    #[schema(required = true)]
     pub next_cursor: Option<String>,
 }
 
-fn limit_of(q: &ListQuery) -> Result<u32, ProblemResponse> {
-    match q.limit {
+fn limit_of(limit: Option<u32>) -> Result<u32, ProblemResponse> {
+    match limit {
         None => Ok(50),
         Some(l) if (1..=1000).contains(&l) => Ok(l),
-        Some(_) => Err(ProblemResponse(Problem::at(
+        Some(_) => Err(ProblemResponse(Problem::param(
             Kind::ValidationFailed,
-            "/limit",
+            "limit",
             "must be 1..=1000",
         ))),
     }
@@ -201,8 +227,11 @@ fn limit_of(q: &ListQuery) -> Result<u32, ProblemResponse> {
     responses((status = 200, description = "A page", body = CaptureList),
               (status = 422, description = "Bad limit or cursor", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn list_captures(State(st): State<AppState>, Query(q): Query<ListQuery>) -> Res {
-    let limit = limit_of(&q)?;
+pub async fn list_captures(
+    State(st): State<AppState>,
+    ProblemQuery(q): ProblemQuery<ListQuery>,
+) -> Res {
+    let limit = limit_of(q.limit)?;
     let page = st
         .storage
         .list_captures(q.cursor.as_deref(), limit)
@@ -221,7 +250,10 @@ pub async fn list_captures(State(st): State<AppState>, Query(q): Query<ListQuery
               (status = 404, description = "No such capture", body = Problem, content_type = "application/problem+json"),
               (status = 409, description = "A queued or running job refers to it", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn delete_capture(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn delete_capture(
+    State(st): State<AppState>,
+    ProblemPath(id): ProblemPath<String>,
+) -> Res {
     match st.storage.delete_capture(&id).await.map_err(sp)? {
         CaptureDeletion::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
         CaptureDeletion::NotFound => Err(ProblemResponse(Problem::new(
@@ -235,12 +267,6 @@ pub async fn delete_capture(State(st): State<AppState>, Path(id): Path<String>) 
     }
 }
 
-#[derive(Debug, Serialize, ToSchema)]
-pub struct JobAccepted {
-    pub id: String,
-    pub status: String,
-}
-
 /// Submit a multi-position run.
 #[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
     params(("Idempotency-Key" = Option<String>, Header, description = "Same key and body: the original job; kept at least 24 h")),
@@ -252,7 +278,7 @@ pub struct JobAccepted {
         (status = 409, description = "The first request with this key is still being processed", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Too large", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid values, a callback host not allowed, or a key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid values, an unknown capture_id (pointer /positions/<i>/capture_id), a callback host not allowed, or a key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "The job queue is full", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -269,7 +295,7 @@ pub async fn create_job(State(st): State<AppState>, headers: HeaderMap, body: Bo
         if let Some(id) = &p.capture_id {
             if st.storage.get_capture_meta(id).await.map_err(sp)?.is_none() {
                 return Err(ProblemResponse(Problem::at(
-                    Kind::NotFound,
+                    Kind::ValidationFailed,
                     format!("/positions/{i}/capture_id"),
                     format!("no capture {id:?}"),
                 )));
@@ -319,20 +345,31 @@ pub async fn create_job(State(st): State<AppState>, headers: HeaderMap, body: Bo
         [(header::LOCATION, loc)],
         Json(JobAccepted {
             id: enq.job.id,
-            status: enq.job.status.as_str().to_string(),
+            status: enq.job.status.into(),
         }),
     )
         .into_response())
 }
 
+/// The job document of the runner (also the callback body), as its DTO: what
+/// is served is what the spec declares.
+pub fn job_out(j: &crate::storage::JobRecord) -> Result<JobOut, ProblemResponse> {
+    serde_json::from_value(crate::jobs::job_json(j)).map_err(|e| {
+        ProblemResponse(Problem::new(
+            Kind::Internal,
+            format!("job {:?} cannot be represented: {e}", j.id),
+        ))
+    })
+}
+
 /// A job with its positions, fused centre and, given the truth, the paper's error figures.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "The job", body = serde_json::Value),
+    responses((status = 200, description = "The job", body = JobOut),
               (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn get_job(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn get_job(State(st): State<AppState>, ProblemPath(id): ProblemPath<String>) -> Res {
     match st.storage.get_job(&id).await.map_err(sp)? {
-        Some(j) => Ok(Json(crate::jobs::job_json(&j)).into_response()),
+        Some(j) => Ok(Json(job_out(&j)?).into_response()),
         None => Err(ProblemResponse(Problem::new(
             Kind::NotFound,
             format!("no job {id:?}"),
@@ -341,18 +378,21 @@ pub async fn get_job(State(st): State<AppState>, Path(id): Path<String>) -> Res 
 }
 
 /// Jobs, newest first, optionally by status.
-#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(ListQuery),
-    responses((status = 200, description = "A page: {items, next_cursor}", body = serde_json::Value),
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobListQuery),
+    responses((status = 200, description = "A page, newest first", body = JobList),
               (status = 422, description = "Bad status, limit or cursor", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn list_jobs(State(st): State<AppState>, Query(q): Query<ListQuery>) -> Res {
-    let limit = limit_of(&q)?;
+pub async fn list_jobs(
+    State(st): State<AppState>,
+    ProblemQuery(q): ProblemQuery<JobListQuery>,
+) -> Res {
+    let limit = limit_of(q.limit)?;
     let status = match q.status.as_deref() {
         None => None,
         Some(s) => Some(s.parse::<JobStatus>().map_err(|_| {
-            ProblemResponse(Problem::at(
+            ProblemResponse(Problem::param(
                 Kind::ValidationFailed,
-                "/status",
+                "status",
                 "queued, running, succeeded, failed or cancelled",
             ))
         })?),
@@ -362,20 +402,28 @@ pub async fn list_jobs(State(st): State<AppState>, Query(q): Query<ListQuery>) -
         .list_jobs(status, q.cursor.as_deref(), limit)
         .await
         .map_err(sp)?;
-    let items: Vec<serde_json::Value> = page.items.iter().map(crate::jobs::job_json).collect();
-    Ok(Json(serde_json::json!({"items": items, "next_cursor": page.next_cursor})).into_response())
+    let items = page
+        .items
+        .iter()
+        .map(job_out)
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Json(JobList {
+        items,
+        next_cursor: page.next_cursor,
+    })
+    .into_response())
 }
 
 /// Cancel: a queued job never runs; a running one stops at the next position.
 #[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "The job after the request", body = serde_json::Value),
+    responses((status = 200, description = "The job after the request", body = JobOut),
               (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
-pub async fn cancel_job(State(st): State<AppState>, Path(id): Path<String>) -> Res {
+pub async fn cancel_job(State(st): State<AppState>, ProblemPath(id): ProblemPath<String>) -> Res {
     match st.storage.request_cancel(&id).await.map_err(sp)? {
         Some(j) => {
             st.job_waker.wake();
-            Ok(Json(crate::jobs::job_json(&j)).into_response())
+            Ok(Json(job_out(&j)?).into_response())
         }
         None => Err(ProblemResponse(Problem::new(
             Kind::NotFound,
@@ -385,6 +433,7 @@ pub async fn cancel_job(State(st): State<AppState>, Path(id): Path<String>) -> R
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct AppendQuery {
     /// Height of the appended rotations (mm).
@@ -399,7 +448,7 @@ pub struct AppendQuery {
     params(("id" = String, Path, description = "Capture id"), AppendQuery),
     request_body(content(
         (String = "text/plain"),
-        (serde_json::Value = "application/json")
+        (RosbridgeMessageDto = "application/json")
     )),
     responses(
         (status = 200, description = "The capture after the append", body = CaptureCreated),
@@ -413,8 +462,8 @@ pub struct AppendQuery {
     ))]
 pub async fn append_layers(
     State(st): State<AppState>,
-    Path(id): Path<String>,
-    Query(q): Query<AppendQuery>,
+    ProblemPath(id): ProblemPath<String>,
+    ProblemQuery(q): ProblemQuery<AppendQuery>,
     headers: HeaderMap,
     body: Body,
 ) -> Res {
@@ -428,9 +477,9 @@ pub async fn append_layers(
         require_json(&headers)?;
     }
     if !q.z_mm.is_finite() {
-        return Err(ProblemResponse(Problem::at(
+        return Err(ProblemResponse(Problem::param(
             Kind::ValidationFailed,
-            "/z_mm",
+            "z_mm",
             "must be finite",
         )));
     }
