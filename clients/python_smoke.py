@@ -2,7 +2,8 @@
 """Smoke test of the Python client generated from openapi/openapi.json
 (openapi-python-client) against a live portloc: run by .ci/python-client.
 
-usage: python_smoke.py BASE_URL
+usage: python_smoke.py BASE_URL   (env PY_SMOKE_WRITE_KEY, PY_SMOKE_READ_KEY:
+the server's keys; without them the server must run without keys)
 
 Everything goes through the generated package `portloc_client`: request
 bodies are its models, responses are parsed by it. The client raises on any
@@ -13,28 +14,39 @@ mismatch fails the run (exit 1); each step prints one line.
 """
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
 
 import attrs
 
-from portloc_client import Client
-from portloc_client.api.captures import create_capture, get_capture
-from portloc_client.api.jobs import create_job, get_job
+from portloc_client import AuthenticatedClient, Client
+from portloc_client.api.captures import create_capture, get_capture, list_captures
+from portloc_client.api.jobs import create_job, get_job, list_jobs
 from portloc_client.api.locate import locate
+from portloc_client.api.ops import problem_doc, readyz
+from portloc_client.api.results import get_result, list_results
 from portloc_client.errors import UnexpectedStatus
 from portloc_client.models import (
     AngleDirectionDto,
     CaptureCreated,
     CaptureOut,
     JobAccepted,
+    JobList,
+    JobOut,
     JobPosition,
     JobRequest,
+    JobStatusDto,
     LayerDto,
     LocateRequest,
     LocateResponse,
+    PositionStatusDto,
     Problem,
+    ProblemTypeDoc,
+    Readiness,
+    ResultList,
+    ResultOut,
     ScanDto,
     SensorDto,
 )
@@ -78,9 +90,9 @@ def typed(name: str, parsed, model) -> bool:
     return True
 
 
-def call(name: str, fn, **kw):
+def call(name: str, fn, via=None, **kw):
     try:
-        return fn.sync_detailed(client=client, **kw)
+        return fn.sync_detailed(client=via or client, **kw)
     except UnexpectedStatus as e:
         step(name, False, f"undocumented status {e.status_code}: {e.content[:300]!r}")
     except (KeyError, TypeError, ValueError) as e:
@@ -119,9 +131,29 @@ def is_problem(name: str, parsed, status: int, slug: str) -> bool:
     return True
 
 
-client = Client(base_url=BASE, raise_on_unexpected_status=True, timeout=30.0)
+WRITE_KEY = os.environ.get("PY_SMOKE_WRITE_KEY")
+READ_KEY = os.environ.get("PY_SMOKE_READ_KEY")
+if WRITE_KEY:
+    client = AuthenticatedClient(base_url=BASE, token=WRITE_KEY, raise_on_unexpected_status=True, timeout=30.0)
+else:
+    client = Client(base_url=BASE, raise_on_unexpected_status=True, timeout=30.0)
 scan = flat_wall_scan()
 samples = sum(len(l.angle_deg) for l in scan.layers)
+
+# 0. auth: no key is the documented 401 problem, a read key on a write route the 403
+if WRITE_KEY:
+    anon = Client(base_url=BASE, raise_on_unexpected_status=True, timeout=30.0)
+    r = call("no key", list_captures, via=anon)
+    if r is not None and is_problem("no key", r.parsed, 401, "unauthorized"):
+        step("no key", r.headers.get("www-authenticate") == "Bearer", f"{r.status_code} {r.parsed.type_}, WWW-Authenticate {r.headers.get('www-authenticate')}")
+    if READ_KEY:
+        reader = AuthenticatedClient(base_url=BASE, token=READ_KEY, raise_on_unexpected_status=True, timeout=30.0)
+        r = call("read key on POST", create_capture, via=reader, body=scan)
+        if r is not None and is_problem("read key on POST", r.parsed, 403, "forbidden"):
+            step("read key on POST", True, f"{r.status_code} {r.parsed.type_}: {r.parsed.detail}")
+        r = call("read key on GET", list_captures, via=reader, limit=5)
+        if r is not None and typed("read key on GET", r.parsed, type(r.parsed)):
+            step("read key on GET", r.status_code == 200, f"{r.status_code} {type(r.parsed).__name__}")
 
 # 1. create a capture
 r = call("create capture", create_capture, body=scan)
@@ -190,39 +222,96 @@ if r is not None and typed("locate port", r.parsed, LocateResponse):
         f"confidence {l.confidence:.3f}, {len(l.edge_points)} edge points, method {l.method.value}",
     )
 
-# 8. a job with one position, polled to succeeded
+# 8. the scan with a port stored as a capture, located by capture_id
+port_cap = None
+r = call("create port capture", create_capture, body=req.scan)
+if r is not None and typed("create port capture", r.parsed, CaptureCreated):
+    port_cap = r.parsed
+    step("create port capture", r.status_code == 201, f"{r.status_code} {port_cap.id}: {port_cap.layers} layers")
+    r = call("locate port capture", locate, body=LocateRequest(capture_id=port_cap.id, port=req.port, reference=req.reference))
+    if r is not None and typed("locate port capture", r.parsed, LocateResponse):
+        l = r.parsed
+        step(
+            "locate port capture",
+            r.status_code == 200 and l.diagnostics.capture_id == port_cap.id and abs(l.center_mm.x - 305) < 3,
+            f"{r.status_code} centre ({l.center_mm.x:.2f}, {l.center_mm.y:.2f}, {l.center_mm.z:.2f}), result {l.result_id}",
+        )
+
+# 9. an unknown capture in a job: the documented 422 problem pointing at the position's capture_id
+r = call("job unknown capture", create_job, body=JobRequest(positions=[JobPosition(label="x", capture_id="cap_missing")]))
+if r is not None and is_problem("job unknown capture", r.parsed, 422, "validation-failed"):
+    p = r.parsed
+    step("job unknown capture", p.pointer == "/positions/0/capture_id", f"{r.status_code} {p.type_} at {p.pointer}")
+
+# 10. a bad query parameter: the documented problem naming it
+r = call("bad limit", list_captures, limit=0)
+if r is not None and is_problem("bad limit", r.parsed, 422, "validation-failed"):
+    p = r.parsed
+    step("bad limit", p.pointer == "/limit" and p.parameter == "limit", f"{r.status_code} {p.type_} at {p.pointer} (parameter {p.parameter})")
+
+# 11. a job of two positions (the port, the flat wall), polled to succeeded, read as the typed Job
+positions = [JobPosition(label="wall", capture_id=cap.id)]
+if port_cap is not None:
+    positions.insert(0, JobPosition(label="front", capture_id=port_cap.id))
 r = call(
     "create job",
     create_job,
-    body=JobRequest(positions=[JobPosition(label="front", capture_id=cap.id)]),
+    body=JobRequest(positions=positions, port=req.port, reference=req.reference),
     idempotency_key=f"python-smoke-{cap.id}",
 )
+job_result_id = None
 if r is not None and typed("create job", r.parsed, JobAccepted):
     job = r.parsed
-    step("create job", r.status_code in (200, 202), f"{r.status_code} {job.id} {job.status}, Location {r.headers.get('location')}")
+    step("create job", r.status_code in (200, 202), f"{r.status_code} {job.id} {job.status.value}, Location {r.headers.get('location')}")
     deadline = time.monotonic() + 60
-    status, parsed = None, None
+    parsed = None
     while time.monotonic() < deadline:
         g = call("poll job", get_job, id=job.id)
-        if g is None:
+        if g is None or not typed("poll job", g.parsed, JobOut):
+            parsed = None
             break
         parsed = g.parsed
-        # the documented model has a `status`; an untyped (schema {}) answer is a dict
-        status = parsed.get("status") if isinstance(parsed, dict) else getattr(parsed, "status", None)
-        status = getattr(status, "value", status)
-        if status in ("succeeded", "failed", "cancelled"):
+        if parsed.status in (JobStatusDto.SUCCEEDED, JobStatusDto.FAILED, JobStatusDto.CANCELLED):
             break
         time.sleep(0.2)
     if parsed is not None:
-        if isinstance(parsed, (dict, list)) or parsed is None:
-            step(
-                "poll job",
-                False,
-                f"reached {status!r}, but GET /v1/jobs/{{id}} 200 has no schema in the spec: the client returns an "
-                f"untyped {type(parsed).__name__}, not a Job model",
-            )
-        elif typed("poll job", parsed, type(parsed)):
-            step("poll job", status == "succeeded", f"{job.id} {status} ({type(parsed).__name__})")
+        got = [(p.label, p.status.value) for p in parsed.positions]
+        want = [("front", "succeeded"), ("wall", "not_found")] if port_cap is not None else [("wall", "not_found")]
+        front = parsed.positions[0] if parsed.positions else None
+        ok = parsed.status == JobStatusDto.SUCCEEDED and got == want
+        if port_cap is not None and ok:
+            ok = front.status == PositionStatusDto.SUCCEEDED and isinstance(front.result, LocateResponse)
+            job_result_id = front.result.result_id if ok else None
+            wall = parsed.positions[1]
+            ok = ok and not isinstance(wall.error, Unset) and not isinstance(wall.error.reason, Unset) and bool(wall.error.reason)
+        fused = parsed.fused
+        step(
+            "poll job",
+            ok,
+            f"{job.id} {parsed.status.value}: {got}; fused "
+            + (f"({fused.center_mm.x:.2f}, {fused.center_mm.y:.2f}, {fused.center_mm.z:.2f}) from {fused.positions_used}" if fused else "none"),
+        )
+
+# 12. lists: jobs, results; one result; readiness; a problem type's description
+r = call("list jobs", list_jobs, limit=5)
+if r is not None and typed("list jobs", r.parsed, JobList):
+    step("list jobs", len(r.parsed.items) >= 1, f"{r.status_code} {len(r.parsed.items)} job(s), next_cursor {r.parsed.next_cursor!r}")
+r = call("list results", list_results, limit=10)
+if r is not None and typed("list results", r.parsed, ResultList):
+    items = r.parsed.items
+    step("list results", len(items) >= 3, f"{r.status_code} {len(items)} result(s): {sorted(set(i.outcome.value for i in items))}")
+    rid = job_result_id or (items[0].id if items else None)
+    if rid:
+        g = call("get result", get_result, id=rid)
+        if g is not None and typed("get result", g.parsed, ResultOut):
+            res = g.parsed
+            step("get result", res.id == rid, f"{g.status_code} {res.id} {res.source.value} {res.outcome.value}, answer {type(res.response).__name__}")
+r = call("readyz", readyz)
+if r is not None and typed("readyz", r.parsed, Readiness):
+    step("readyz", r.parsed.status.value == "ready", f"{r.status_code} {r.parsed.status.value}, storage {r.parsed.storage.backend}")
+r = call("problem doc", problem_doc, slug="invalid-parameter")
+if r is not None and typed("problem doc", r.parsed, ProblemTypeDoc):
+    step("problem doc", r.parsed.status == 400, f"{r.status_code} {r.parsed.type_}: {r.parsed.title}")
 
 print(f"python client: {'all steps passed' if not problems else f'{len(problems)} problem(s)'}")
 sys.exit(1 if problems else 0)
