@@ -547,11 +547,18 @@ async fn info(State(state): State<AppState>) -> Json<Info> {
               (status = 404, description = "No such problem type", body = Problem, content_type = "application/problem+json")))]
 async fn problem_doc(extract::ProblemPath(slug): extract::ProblemPath<String>) -> Response {
     match Kind::from_slug(&slug) {
-        Some(k) => Json(serde_json::json!({
-            "type": format!("/problems/{}", k.slug()), "title": k.title(), "status": k.status(), "description": k.describe()
-        }))
+        Some(k) => Json(crate::api::dto::ProblemTypeDoc {
+            type_: format!("/problems/{}", k.slug()),
+            title: k.title().into(),
+            status: k.status(),
+            description: k.describe().into(),
+        })
         .into_response(),
-        None => ProblemResponse(Problem::new(Kind::NotFound, format!("no problem type {slug:?}"))).into_response(),
+        None => ProblemResponse(Problem::new(
+            Kind::NotFound,
+            format!("no problem type {slug:?}"),
+        ))
+        .into_response(),
     }
 }
 
