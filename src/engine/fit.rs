@@ -525,72 +525,11 @@ fn partition_near(ang: &[f64], at: f64, pred: impl Fn(f64) -> bool) -> usize {
     p
 }
 
-/// Sensor-frame points (d cos θ, d sin θ) of each rotation's samples, by
-/// sorted position, computed once over the union of the windows asked for
-/// (NaN for samples without a return).
-struct PointCache {
-    per_rot: Vec<(usize, Vec<(f64, f64)>)>,
-}
-
-impl PointCache {
-    fn new(n_rot: usize) -> PointCache {
-        PointCache {
-            per_rot: vec![(0, Vec::new()); n_rot],
-        }
-    }
-    fn ensure(&mut self, scan: &Scan, ix: &AngleIndex, ri: usize, p0: usize, p1: usize) {
-        if p0 >= p1 {
-            return;
-        }
-        let sign = scan.sensor.direction.sign();
-        let rot = &scan.rotations[ri];
-        let q = rot.quality.as_deref();
-        let ang = ix.angles(scan, ri);
-        let orig = |p: usize| match &ix.sorted[ri] {
-            None => p,
-            Some((_, idx)) => idx[p] as usize,
-        };
-        let point = |p: usize| {
-            let i = orig(p);
-            let d = rot.distance_mm[i];
-            if valid(d, q, i) {
-                let (s, c) = sin_cos_deg(sign, ang[p]);
-                (d * c, d * s)
-            } else {
-                (f64::NAN, f64::NAN)
-            }
-        };
-        let (lo, xy) = &mut self.per_rot[ri];
-        if xy.is_empty() {
-            *lo = p0;
-            xy.extend((p0..p1).map(point));
-            return;
-        }
-        let hi = *lo + xy.len();
-        if p0 >= *lo && p1 <= hi {
-            return;
-        }
-        let (nlo, nhi) = (p0.min(*lo), p1.max(hi));
-        let mut v = Vec::with_capacity(nhi - nlo);
-        v.extend((nlo..*lo).map(point));
-        v.extend_from_slice(xy);
-        v.extend((hi..nhi).map(point));
-        *lo = nlo;
-        *xy = v;
-    }
-    #[inline]
-    fn get(&self, ri: usize, p: usize) -> (f64, f64) {
-        let (lo, xy) = &self.per_rot[ri];
-        xy[p - lo]
-    }
-}
-
-/// The scan with its angle index and point cache: what the window queries need.
+/// The scan with its angle index: what the window queries need.
 struct Samples<'a> {
     scan: &'a Scan,
     rows: &'a [(f64, Vec<usize>)],
     index: AngleIndex,
-    points: PointCache,
     scratch: Vec<(u32, u32)>,
 }
 
@@ -600,7 +539,6 @@ impl<'a> Samples<'a> {
             scan,
             rows,
             index: AngleIndex::new(scan),
-            points: PointCache::new(scan.rotations.len()),
             scratch: Vec::new(),
         }
     }
@@ -756,33 +694,66 @@ impl Wall {
 /// hole cells and their neighbours (edge pixels bias a wall fit).
 fn wall_points(sm: &mut Samples, grid: &Grid, center_deg: f64, half_deg: f64) -> Vec<(f64, f64)> {
     let scan = sm.scan;
+    let sign = scan.sensor.direction.sign();
     let iv = Intervals::new(center_deg, half_deg);
-    let mut out = Vec::new();
+    // every rotation's runs of sorted positions, and room for all of them
+    let runs: Vec<[(usize, usize); 2]> = (0..scan.rotations.len())
+        .map(|ri| sm.index.ranges(scan, ri, &iv))
+        .collect();
+    let cap = runs
+        .iter()
+        .flatten()
+        .map(|&(p0, p1)| p1.saturating_sub(p0))
+        .sum();
+    let mut out = Vec::with_capacity(cap);
     for (r, (_, rots)) in sm.rows.iter().enumerate() {
         let near = &grid.near[r * BINS..(r + 1) * BINS];
         for &ri in rots {
-            let ranges = sm.index.ranges(scan, ri, &iv);
-            for (p0, p1) in ranges {
-                sm.points.ensure(scan, &sm.index, ri, p0, p1);
+            let rot = &scan.rotations[ri];
+            let q = rot.quality.as_deref();
+            let dist = &rot.distance_mm[..];
+            match &sm.index.sorted[ri] {
+                None => {
+                    // samples already in angle order: straight runs
+                    let ang = &rot.angle_deg[..];
+                    for (p0, p1) in runs[ri] {
+                        for i in p0..p1 {
+                            let a = ang[i];
+                            let d = dist[i];
+                            if wrap180_fast(a - center_deg).abs() > half_deg
+                                || near[sample_bin(a)]
+                                || !valid(d, q, i)
+                            {
+                                continue;
+                            }
+                            let (s, c) = sin_cos_deg(sign, a);
+                            out.push((d * c, d * s));
+                        }
+                    }
+                }
+                Some(_) => {
+                    let mut kept = Vec::new();
+                    sm.index.visit(
+                        scan,
+                        ri,
+                        center_deg,
+                        half_deg,
+                        runs[ri],
+                        &mut sm.scratch,
+                        |i, _, a| {
+                            let d = dist[i];
+                            if !near[sample_bin(a)] && valid(d, q, i) {
+                                kept.push((i, a));
+                            }
+                        },
+                    );
+                    for (i, a) in kept {
+                        let (s, c) = sin_cos_deg(sign, a);
+                        let d = dist[i];
+                        out.push((d * c, d * s));
+                    }
+                }
             }
-            let points = &sm.points;
-            sm.index.visit(
-                scan,
-                ri,
-                center_deg,
-                half_deg,
-                ranges,
-                &mut sm.scratch,
-                |_, p, a| {
-                    if near[sample_bin(a)] {
-                        return;
-                    }
-                    let xy = points.get(ri, p);
-                    if !xy.0.is_nan() {
-                        out.push(xy);
-                    }
-                },
-            );
         }
     }
     out
