@@ -1163,18 +1163,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     if rows.len() < p.min_layers + 2 {
         return Err(LocateError::PortNotFound(NotFound::TooFewLayers));
     }
-    let __t = std::time::Instant::now();
-    let __dbg = std::env::var("DBG_T").is_ok();
-    macro_rules! ph {
-        ($n:expr) => {
-            if __dbg {
-                eprintln!("{:>14} {:>8.1}", $n, __t.elapsed().as_secs_f64() * 1e6);
-            }
-        };
-    }
-    ph!("rows");
     let mut sm = Samples::new(scan, &rows);
-    ph!("samples");
     let window_span = cfg
         .window_deg
         .map_or(Span::All, |(lo, hi)| Span::Window(lo, hi));
@@ -1190,7 +1179,6 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         }
         _ => None,
     };
-    ph!("grids");
     let reference = match &cfg.reference {
         Some(r) => {
             let full = full_grid.as_ref().unwrap_or(&grid);
@@ -1199,9 +1187,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         }
         None => None,
     };
-    ph!("reference");
     let comps = components(&grid);
-    ph!("components");
     let mut reason: Option<NotFound> = None;
     let note = |reason: &mut Option<NotFound>, r: NotFound| {
         // keep the most telling reason: outside heights > not a port > none
@@ -1293,9 +1279,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
             reason.unwrap_or(NotFound::NoCandidate),
         ));
     };
-    ph!("analyse");
     let r = to_location(scan, cfg, f, &rows, n_cands);
-    ph!("to_location");
     Ok(r)
 }
 
