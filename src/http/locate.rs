@@ -109,8 +109,13 @@ pub struct Record {
     pub body: Option<Bytes>,
 }
 
+/// How long a locate waits for its result to be recorded before it answers
+/// without it (storage down or congested: the answer is never held hostage).
+pub const RECORD_BUDGET: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Stores the result and puts its id into the answer. Storage being down
-/// does not stop a locate: the answer then has no `result_id`.
+/// (or slower than [`RECORD_BUDGET`]) does not stop a locate: the answer
+/// then has no `result_id`.
 async fn record_result(
     state: &AppState,
     rec: Record,
@@ -152,7 +157,11 @@ async fn record_result(
         engine_us,
         total_us: Some(t0.elapsed().as_micros() as u64),
     };
-    match state.storage.put_result(new).await {
+    let stored = match tokio::time::timeout(RECORD_BUDGET, state.storage.put_result(new)).await {
+        Ok(r) => r.map_err(|e| e.to_string()),
+        Err(_) => Err(format!("no answer within {} ms", RECORD_BUDGET.as_millis())),
+    };
+    match stored {
         Ok(meta) => match out {
             Ok(mut r) => {
                 r.result_id = Some(meta.id);
@@ -164,7 +173,7 @@ async fn record_result(
             }
         },
         Err(e) => {
-            tracing::warn!(error = %e, "the result could not be stored");
+            tracing::warn!(error = %e, "the result could not be stored; answering without result_id");
             metrics::counter!("portloc_results_store_failures_total").increment(1);
             out
         }

@@ -78,12 +78,27 @@ pub enum StartError {
     Auth(String),
 }
 
+/// How long a PostgreSQL call waits for a connection before it fails.
+pub const PG_ACQUIRE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// Opens the configured storage: PostgreSQL when a URL is given, else SQLite in the data dir.
 pub async fn open_storage(
     config: &Config,
 ) -> Result<Arc<dyn Storage>, crate::storage::StorageError> {
     Ok(match &config.database_url {
-        Some(url) => Arc::new(crate::storage::PgStorage::connect(url).await?),
+        // Fail fast when the database is unreachable (sqlx retries a refused
+        // connection until the acquire timeout): a 503 in seconds, not a hang.
+        Some(url) => Arc::new(
+            crate::storage::PgStorage::connect_with(
+                url.parse()
+                    .map_err(crate::storage::StorageError::Database)?,
+                crate::storage::StorageOptions {
+                    acquire_timeout: PG_ACQUIRE_TIMEOUT,
+                    ..Default::default()
+                },
+            )
+            .await?,
+        ),
         None => Arc::new(crate::storage::SqliteStorage::open(&config.data_dir).await?),
     })
 }
@@ -362,10 +377,11 @@ async fn problem_instance_mw(req: Request, next: Next) -> Response {
             let Ok(bytes) = axum::body::to_bytes(body, 1 << 20).await else {
                 return StatusCode::INTERNAL_SERVER_ERROR.into_response();
             };
-            let Ok(mut p) = serde_json::from_slice::<Problem>(&bytes) else {
+            // a JSON object, so that extension members survive
+            let Ok(serde_json::Value::Object(mut p)) = serde_json::from_slice(&bytes) else {
                 return Response::from_parts(parts, axum::body::Body::from(bytes));
             };
-            p.instance.get_or_insert(id);
+            p.entry("instance").or_insert(id.into());
             let out = serde_json::to_vec(&p).unwrap_or_default();
             parts.headers.remove(header::CONTENT_LENGTH);
             Response::from_parts(parts, axum::body::Body::from(out))
@@ -466,18 +482,40 @@ async fn healthz() -> &'static str {
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = tokio::time::timeout(std::time::Duration::from_secs(2), state.storage.ping()).await;
     let db_ok = matches!(db, Ok(Ok(())));
-    let body = serde_json::json!({
-        "status": if db_ok { "ready" } else { "degraded" },
-        "storage": {"backend": state.storage.backend(), "ok": db_ok},
-        "workers": {"running": state.job_stats.snapshot().running},
-        "locate": "ok",
-    });
-    let code = if db_ok {
-        StatusCode::OK
-    } else {
-        StatusCode::SERVICE_UNAVAILABLE
+    let storage = serde_json::json!({"backend": state.storage.backend(), "ok": db_ok});
+    let workers = serde_json::json!({"running": state.job_stats.snapshot().running});
+    if db_ok {
+        let body = serde_json::json!({
+            "status": "ready", "storage": storage, "workers": workers, "locate": "ok",
+        });
+        return (StatusCode::OK, Json(body)).into_response();
+    }
+    // Not ready: a storage-unavailable problem, with the same members as extensions.
+    let detail = match db {
+        Ok(Err(e)) => format!("the storage check failed: {e}"),
+        _ => "the storage did not answer within 2 s".to_string(),
     };
-    (code, Json(body)).into_response()
+    tracing::warn!(%detail, "not ready");
+    let p = Problem::new(Kind::StorageUnavailable, detail).retry_after(5);
+    let mut body = serde_json::to_value(&p).unwrap_or_default();
+    if let Some(o) = body.as_object_mut() {
+        o.insert("state".into(), "degraded".into());
+        o.insert("storage".into(), storage);
+        o.insert("workers".into(), workers);
+        o.insert("locate".into(), "ok".into());
+    }
+    (
+        StatusCode::SERVICE_UNAVAILABLE,
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/problem+json"),
+            ),
+            (header::RETRY_AFTER, HeaderValue::from(5u32)),
+        ],
+        serde_json::to_vec(&body).unwrap_or_default(),
+    )
+        .into_response()
 }
 
 #[derive(serde::Serialize, utoipa::ToSchema)]

@@ -51,6 +51,35 @@ pub async fn spawn_app_with(mut f: impl FnMut(&mut Config)) -> TestApp {
     }
 }
 
+/// Starts the real service around a storage the test made (e.g. a fault
+/// injecting wrapper), with a fresh data dir for anything else.
+pub async fn spawn_app_on(
+    storage: std::sync::Arc<dyn portloc::storage::Storage>,
+    dir: tempfile::TempDir,
+    mut f: impl FnMut(&mut Config),
+) -> TestApp {
+    let mut cfg = Config {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.path().to_path_buf(),
+        ..Config::default()
+    };
+    f(&mut cfg);
+    let listener = tokio::net::TcpListener::bind(cfg.addr).await.expect("bind");
+    let app = Application::with_parts(cfg, listener, storage).expect("the service starts");
+    let addr = app.local_addr();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(app.run_until(async move {
+        let _ = rx.await;
+    }));
+    TestApp {
+        addr,
+        base: format!("http://{addr}"),
+        client: reqwest::Client::builder().build().unwrap(),
+        _dir: dir,
+        shutdown: Some(tx),
+    }
+}
+
 pub async fn spawn_app() -> TestApp {
     spawn_app_with(|_| {}).await
 }

@@ -1,0 +1,439 @@
+//! Storage faults under the running service: the database unreachable, the
+//! disk full, an answer lost after the commit, a write failing half-way.
+//! Locate keeps answering, readiness says the service is degraded, job and
+//! capture submissions answer 503 with Retry-After, and nothing is
+//! half-written.
+
+mod common;
+#[path = "common/faulty.rs"]
+mod faulty;
+use common::*;
+use faulty::{Fault, FaultyStorage};
+use portloc::storage::{SqliteStorage, Storage};
+use serde_json::{json, Value};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The fixture's locate request without its scan, and the scan.
+fn request_parts(name: &str) -> (Value, Value) {
+    let mut v: Value = serde_json::from_slice(&fixture(name)).unwrap();
+    let scan = v.as_object_mut().unwrap().remove("scan").unwrap();
+    (v, scan)
+}
+
+fn job_body(positions: Vec<Value>) -> Value {
+    let (mut opts, _) = request_parts("paper-front-s0");
+    opts["positions"] = json!(positions);
+    opts
+}
+
+async fn faulty_app() -> (TestApp, Arc<FaultyStorage>) {
+    let dir = tempfile::tempdir().unwrap();
+    let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
+    let storage = FaultyStorage::new(real);
+    let app = spawn_app_on(storage.clone(), dir, |c| {
+        c.jobs.poll = Duration::from_millis(50);
+    })
+    .await;
+    (app, storage)
+}
+
+async fn is_problem(r: reqwest::Response, status: u16, slug: &str) -> Value {
+    assert_eq!(r.status(), status, "{}", r.url());
+    let ct = r.headers().get("content-type").unwrap().to_str().unwrap();
+    assert!(ct.starts_with("application/problem+json"), "{ct}");
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["type"], format!("/problems/{slug}"), "{v}");
+    assert_eq!(v["status"], status);
+    v
+}
+
+fn retry_after(r: &reqwest::Response) -> u64 {
+    r.headers()
+        .get("retry-after")
+        .unwrap_or_else(|| panic!("{} {} has no Retry-After", r.status(), r.url()))
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+async fn poll_job(app: &TestApp, id: &str) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let v: Value = app
+            .client
+            .get(app.url(&format!("/v1/jobs/{id}")))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if ["succeeded", "failed", "cancelled"].contains(&v["status"].as_str().unwrap_or("")) {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "job {id} did not finish: {v}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn list(app: &TestApp, path: &str) -> Vec<Value> {
+    let r = app.client.get(app.url(path)).send().await.unwrap();
+    assert_eq!(r.status(), 200, "{path}");
+    let v: Value = r.json().await.unwrap();
+    v["items"].as_array().unwrap().clone()
+}
+
+/// Every call fails (`fault`), then storage comes back.
+async fn down_then_back(fault: Fault) {
+    let (app, storage) = faulty_app().await;
+    let (_, scan) = request_parts("paper-front-s0");
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let cap = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    storage.set(fault);
+
+    // readiness says so, as a problem
+    let r = app.client.get(app.url("/readyz")).send().await.unwrap();
+    assert!(retry_after(&r) >= 1);
+    let v = is_problem(r, 503, "storage-unavailable").await;
+    assert_eq!(v["storage"]["ok"], false, "{v}");
+    assert_eq!(v["locate"], "ok", "{v}");
+    // liveness does not depend on storage
+    let r = app.client.get(app.url("/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+
+    // an inline locate still answers, promptly, with no result_id: nothing was recorded
+    let t = Instant::now();
+    let r = app
+        .client
+        .post(app.url("/v1/locate"))
+        .header("content-type", "application/json")
+        .body(fixture("paper-front-s0"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["center_mm"]["x"].is_f64(), "{v}");
+    assert!(v.get("result_id").is_none_or(Value::is_null), "{v}");
+    assert!(t.elapsed() < Duration::from_secs(10), "{:?}", t.elapsed());
+
+    // a locate of a stored capture cannot run
+    let r = app
+        .client
+        .post(app.url("/v1/locate"))
+        .json(&json!({"capture_id": cap}))
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+
+    // job submissions: 503 with Retry-After, inline or from a capture, with a key
+    let inline_job = job_body(vec![json!({"label": "front", "scan": scan})]);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-down")
+        .json(&inline_job)
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .json(&job_body(vec![
+            json!({"label": "front", "capture_id": cap}),
+        ]))
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+
+    // captures: 503 with Retry-After (JSON and CSV)
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan)
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+    let r = app
+        .client
+        .post(app.url("/v1/captures?x_mm=0&y_mm=0&yaw_deg=90"))
+        .header("content-type", "text/csv")
+        .body("z_mm,angle_deg,distance_mm\n150,0,305\n150,1,305\n")
+        .send()
+        .await
+        .unwrap();
+    is_problem(r, 503, "storage-unavailable").await;
+
+    // reads too, never a 500
+    for path in ["/v1/jobs", "/v1/captures", "/v1/results"] {
+        let r = app.client.get(app.url(path)).send().await.unwrap();
+        is_problem(r, 503, "storage-unavailable").await;
+    }
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/captures/{cap}")))
+        .send()
+        .await
+        .unwrap();
+    is_problem(r, 503, "storage-unavailable").await;
+    let r = app.client.get(app.url("/metrics")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(storage.failed.load(std::sync::atomic::Ordering::Relaxed) > 0);
+
+    // back
+    storage.set(Fault::None);
+    let r = app.client.get(app.url("/readyz")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["storage"]["ok"], true);
+
+    // nothing of the failed attempts is there: one capture, no job, no result
+    let caps = list(&app, "/v1/captures").await;
+    assert_eq!(caps.len(), 1, "{caps:?}");
+    assert_eq!(caps[0]["id"], cap.as_str());
+    assert!(list(&app, "/v1/jobs").await.is_empty());
+    assert!(list(&app, "/v1/results").await.is_empty());
+    // the key tried while down was never taken: it makes a new job now
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-down")
+        .json(&inline_job)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let job = poll_job(&app, &id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 1, "{job}");
+    assert_eq!(list(&app, "/v1/jobs").await.len(), 1);
+    // and locates are recorded again
+    let r = app
+        .client
+        .post(app.url("/v1/locate"))
+        .header("content-type", "application/json")
+        .body(fixture("paper-front-s0"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["result_id"].is_string(), "{v}");
+}
+
+#[tokio::test]
+async fn database_unreachable_then_back() {
+    down_then_back(Fault::Unreachable).await;
+}
+
+#[tokio::test]
+async fn disk_full_then_back() {
+    down_then_back(Fault::DiskFull).await;
+}
+
+/// A running job whose storage goes away: it is neither lost nor recorded
+/// twice; it finishes once storage is back.
+#[tokio::test]
+async fn a_job_survives_storage_going_away_under_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
+    let storage = FaultyStorage::new(real);
+    let app = spawn_app_on(storage.clone(), dir, |c| {
+        c.jobs.poll = Duration::from_millis(50);
+        c.jobs.lease = Duration::from_millis(1500);
+        c.jobs.heartbeat = Duration::from_millis(500);
+    })
+    .await;
+    let (_, scan) = request_parts("paper-front-s0");
+    // the result write fails: complete never gets through while down
+    storage.set_only(Fault::Unreachable, &["complete", "put_result"]);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .json(&job_body(vec![
+            json!({"label": "a", "scan": scan}),
+            json!({"label": "b", "scan": scan}),
+        ]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // wait until completion was tried and failed
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while storage.failed.load(std::sync::atomic::Ordering::Relaxed) < 3 {
+        assert!(Instant::now() < deadline, "the job never tried to complete");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    storage.set(Fault::None);
+    let job = poll_job(&app, &id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["positions"].as_array().unwrap().len(), 2, "{job}");
+    assert_eq!(list(&app, "/v1/jobs").await.len(), 1);
+}
+
+/// The enqueue commits but its answer is lost: the client sees 503 and
+/// retries with its Idempotency-Key; it gets the original job, not a second.
+#[tokio::test]
+async fn an_answer_lost_after_the_commit_is_replayed_by_its_key() {
+    let (app, storage) = faulty_app().await;
+    let (_, scan) = request_parts("paper-front-s0");
+    let body = job_body(vec![json!({"label": "front", "scan": scan})]);
+    storage.set_only(Fault::AnswerLost, &["enqueue"]);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-lost")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+    storage.set(Fault::None);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-lost")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "a replay of the committed job");
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let jobs = list(&app, "/v1/jobs").await;
+    assert_eq!(jobs.len(), 1, "{jobs:?}");
+    assert_eq!(jobs[0]["id"], id.as_str());
+    assert_eq!(poll_job(&app, &id).await["status"], "succeeded");
+}
+
+/// A multi-statement write failing half-way (the job row is in, the insert
+/// of its capture reference fails, as on a full disk): all or nothing.
+#[tokio::test]
+async fn a_write_failing_half_way_leaves_nothing() {
+    let app = spawn_app_with(|c| c.jobs.poll = Duration::from_millis(50)).await;
+    let (_, scan) = request_parts("paper-front-s0");
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let cap = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // a second connection to the service's database file makes the second
+    // statement of an enqueue fail
+    let db = sqlx::sqlite::SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(
+            sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(app._dir.path().join(SqliteStorage::FILE_NAME))
+                .busy_timeout(Duration::from_secs(5)),
+        )
+        .await
+        .unwrap();
+    sqlx::query(
+        "CREATE TRIGGER injected_full BEFORE INSERT ON job_captures \
+         BEGIN SELECT RAISE(ABORT, 'database or disk is full (injected)'); END",
+    )
+    .execute(&db)
+    .await
+    .unwrap();
+    let body = job_body(vec![
+        json!({"label": "a", "capture_id": cap}),
+        json!({"label": "b", "scan": scan}),
+    ]);
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-half")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+    let count = |sql: &'static str| {
+        let db = db.clone();
+        async move {
+            sqlx::query_scalar::<_, i64>(sql)
+                .fetch_one(&db)
+                .await
+                .unwrap()
+        }
+    };
+    assert_eq!(count("SELECT COUNT(*) FROM jobs").await, 0, "no job row");
+    assert_eq!(count("SELECT COUNT(*) FROM job_captures").await, 0);
+    assert_eq!(
+        count("SELECT COUNT(*) FROM idempotency_keys").await,
+        0,
+        "the key reservation was given back"
+    );
+    assert!(list(&app, "/v1/jobs").await.is_empty());
+    // the capture is not held by a job that does not exist
+    sqlx::query("DROP TRIGGER injected_full")
+        .execute(&db)
+        .await
+        .unwrap();
+    // the retry with the same key makes exactly one job, which runs
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-half")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let job = poll_job(&app, &id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(count("SELECT COUNT(*) FROM jobs").await, 1);
+    assert_eq!(count("SELECT COUNT(*) FROM job_captures").await, 1);
+    let r = app
+        .client
+        .delete(app.url(&format!("/v1/captures/{cap}")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 204, "a finished job does not hold its capture");
+    db.close().await;
+}
