@@ -174,9 +174,33 @@ fn serve(a: ServeArgs) -> ExitCode {
     })
 }
 
+/// Writes `text` and a newline to stdout. A reader that went away (EPIPE,
+/// e.g. `portloc locate f | head -c 10`) is not a failure: the rest of the
+/// output is unwanted, so the command ends quietly with the exit code it
+/// would have had. Any other write error is reported, exit 1.
+fn print_or(code: ExitCode, text: &str) -> ExitCode {
+    let mut out = std::io::stdout().lock();
+    let written = out
+        .write_all(text.as_bytes())
+        .and_then(|_| out.write_all(b"\n"))
+        .and_then(|_| out.flush());
+    match written {
+        Ok(()) => code,
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => code,
+        Err(e) => {
+            let _ = writeln!(std::io::stderr(), "portloc: cannot write the output: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn write_out(path: &PathBuf, bytes: &[u8]) -> std::io::Result<()> {
     if path.as_os_str() == "-" {
-        std::io::stdout().write_all(bytes)
+        let mut out = std::io::stdout().lock();
+        match out.write_all(bytes).and_then(|_| out.flush()) {
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+            r => r,
+        }
     } else {
         std::fs::write(path, bytes)
     }
@@ -204,22 +228,22 @@ fn main() -> ExitCode {
                 }
             };
             match portloc::api::locate_inline(&bytes, Config::default().limits.scan_limits()) {
-                Ok((_, Some(r))) => {
-                    println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
-                    ExitCode::SUCCESS
-                }
+                Ok((_, Some(r))) => print_or(
+                    ExitCode::SUCCESS,
+                    &serde_json::to_string_pretty(&r).unwrap_or_default(),
+                ),
                 Ok((_, None)) => {
                     eprintln!("portloc: a capture_id needs the service; give an inline scan");
                     ExitCode::from(2)
                 }
-                Err(p) => {
-                    println!("{}", serde_json::to_string_pretty(&p).unwrap_or_default());
+                Err(p) => print_or(
                     ExitCode::from(if p.kind() == Some(portloc::problem::Kind::PortNotFound) {
                         3
                     } else {
                         2
-                    })
-                }
+                    }),
+                    &serde_json::to_string_pretty(&p).unwrap_or_default(),
+                ),
             }
         }
         Cmd::Simulate {
@@ -262,20 +286,18 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             let (token, line) = portloc::auth::keygen(scope, &name);
-            println!("key:  {token}");
-            println!("line: {line}");
+            let code = print_or(ExitCode::SUCCESS, &format!("key:  {token}\nline: {line}"));
             eprintln!("Give the key to the client (Authorization: Bearer <key>); add the line to the key file. The key is not stored anywhere.");
-            ExitCode::SUCCESS
+            code
         }
         Cmd::Openapi => {
             use utoipa::OpenApi;
-            println!(
-                "{}",
-                portloc::http::openapi::ApiDoc::openapi()
+            print_or(
+                ExitCode::SUCCESS,
+                &portloc::http::openapi::ApiDoc::openapi()
                     .to_pretty_json()
-                    .unwrap_or_default()
-            );
-            ExitCode::SUCCESS
+                    .unwrap_or_default(),
+            )
         }
     }
 }
