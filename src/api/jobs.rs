@@ -223,7 +223,7 @@ impl PositionLocator for ApiLocator {
                 v
             }),
             Err(e) => {
-                tracing::warn!(job = job_id, error = %e, "the result could not be stored");
+                tracing::warn!(error = %e, "the result could not be stored");
                 out
             }
         }

@@ -308,6 +308,8 @@ pub async fn create_job(State(st): State<AppState>, headers: HeaderMap, body: Bo
         .await
         .map_err(sp)?;
     st.job_waker.wake();
+    tracing::Span::current().record("job_id", enq.job.id.as_str());
+    tracing::info!(replayed = enq.replayed, "job submitted");
     let loc = format!("/v1/jobs/{}", enq.job.id);
     let status = if enq.replayed {
         StatusCode::OK

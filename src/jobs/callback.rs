@@ -83,7 +83,7 @@ pub(crate) async fn deliver(inner: Arc<Inner>, job: JobRecord) {
         }
         Some(error) => {
             JobStats::bump(&inner.stats.callback_failures);
-            tracing::warn!(job = %job.id, attempt, %error, "callback delivery failed");
+            tracing::warn!(attempt, %error, "callback delivery failed");
             if attempt >= cfg.max_attempts {
                 CallbackOutcome::Failed { error }
             } else {

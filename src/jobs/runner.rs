@@ -15,6 +15,7 @@ use tokio::sync::Notify;
 use tokio::task::JoinSet;
 use tokio::time::{interval, interval_at, Instant, MissedTickBehavior};
 use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
 
 /// Callback delivery settings.
 #[derive(Debug, Clone)]
@@ -298,7 +299,9 @@ impl Inner {
         while !self.shutdown.is_cancelled() {
             match self.storage.claim(&owner, self.config.lease).await {
                 Ok(Some(claimed)) => {
-                    self.run(claimed).await;
+                    // every line about this job, from any of its tasks, carries its id
+                    let span = tracing::info_span!("job", job_id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
+                    self.run(claimed).instrument(span).await;
                     continue;
                 }
                 Ok(None) => {}
@@ -326,7 +329,12 @@ impl Inner {
         });
         if rescued {
             JobStats::bump(&self.stats.rescues);
-            tracing::info!(job = %job.id, attempts = job.attempts, "rescued a job whose lease had expired");
+            tracing::info!(
+                attempts = job.attempts,
+                "rescued a job whose lease had expired"
+            );
+        } else {
+            tracing::info!("job claimed");
         }
         let outcome = if exhausted {
             Outcome::Fail {
@@ -339,15 +347,18 @@ impl Inner {
         } else {
             let stop_heartbeat = CancellationToken::new();
             let lost = CancellationToken::new();
-            let heartbeat = tokio::spawn(heartbeat(
-                self.storage.clone(),
-                job.id.clone(),
-                token.clone(),
-                self.config.lease,
-                self.config.heartbeat_interval,
-                stop_heartbeat.clone(),
-                lost.clone(),
-            ));
+            let heartbeat = tokio::spawn(
+                heartbeat(
+                    self.storage.clone(),
+                    job.id.clone(),
+                    token.clone(),
+                    self.config.lease,
+                    self.config.heartbeat_interval,
+                    stop_heartbeat.clone(),
+                    lost.clone(),
+                )
+                .in_current_span(),
+            );
             let outcome = self.execute(&job, &token, &lost).await;
             stop_heartbeat.cancel();
             if let Err(e) = heartbeat.await {
@@ -396,14 +407,18 @@ impl Inner {
                 Ok(Some(_)) => {}
                 Ok(None) => return Outcome::LeaseLost,
                 Err(e) => {
-                    tracing::warn!(job = %job.id, error = %e, "could not check the job for a cancel request")
+                    tracing::warn!(error = %e, "could not check the job for a cancel request")
                 }
             }
+            let position = tracing::info_span!("position", job_id = %job.id, index);
             let locate = {
                 let locator = self.locator.clone();
                 let request = request.clone();
                 let job_id = job.id.clone();
-                tokio::spawn(async move { locator.locate_position(&job_id, &request, index).await })
+                tokio::spawn(
+                    async move { locator.locate_position(&job_id, &request, index).await }
+                        .instrument(position.clone()),
+                )
             };
             let abort = locate.abort_handle();
             let located = tokio::select! {
@@ -419,14 +434,24 @@ impl Inner {
                         "detail": message,
                         "position": index,
                     });
+                    position.in_scope(|| tracing::warn!(%message, "position failed transiently"));
                     return Outcome::Retry {
                         error,
                         partial: build_result(&request, &outcomes),
                     };
                 }
-                Ok(outcome) => outcomes.push(outcome),
+                Ok(outcome) => {
+                    let status = match &outcome {
+                        Ok(_) => "found",
+                        Err(PositionError::NotFound(_)) => "not_found",
+                        Err(_) => "failed",
+                    };
+                    position.in_scope(|| tracing::info!(status, "position located"));
+                    outcomes.push(outcome)
+                }
                 Err(e) => {
-                    tracing::error!(job = %job.id, index, error = %e, "locating a position panicked");
+                    let _in = position.enter();
+                    tracing::error!(error = %e, "locating a position panicked");
                     outcomes.push(Err(PositionError::Invalid(problem(
                         "internal",
                         "internal error",
@@ -463,11 +488,11 @@ impl Inner {
                 match status {
                     Some(Some(JobStatus::Queued)) => {
                         JobStats::bump(&self.stats.retries);
-                        tracing::info!(job = id, attempts = job.attempts, %retry_at, "a job failed transiently; retrying later");
+                        tracing::info!(attempts = job.attempts, %retry_at, "a job failed transiently; retrying later");
                     }
                     Some(Some(_)) => self.ended(job, JobStatus::Failed),
                     Some(None) => {
-                        tracing::warn!(job = id, "lost the lease before recording a failed attempt")
+                        tracing::warn!("lost the lease before recording a failed attempt")
                     }
                     None => {}
                 }
@@ -481,7 +506,7 @@ impl Inner {
                 {
                     Some(Some(_)) => self.ended(job, JobStatus::Failed),
                     Some(None) => {
-                        tracing::warn!(job = id, "lost the lease before recording a failure")
+                        tracing::warn!("lost the lease before recording a failure")
                     }
                     None => {}
                 }
@@ -492,13 +517,13 @@ impl Inner {
             {
                 Some(true) => {
                     JobStats::bump(&self.stats.released);
-                    tracing::info!(job = id, "handed an unfinished job back at shutdown");
+                    tracing::info!("handed an unfinished job back at shutdown");
                 }
-                Some(false) => tracing::warn!(job = id, "lost the lease before releasing the job"),
+                Some(false) => tracing::warn!("lost the lease before releasing the job"),
                 None => {}
             },
             Outcome::LeaseLost => {
-                tracing::warn!(job = id, "lost the lease; another worker has the job")
+                tracing::warn!("lost the lease; another worker has the job")
             }
         }
     }
@@ -512,7 +537,7 @@ impl Inner {
         {
             Some(true) => self.ended(job, status),
             Some(false) => {
-                tracing::warn!(job = %job.id, "lost the lease before recording the result")
+                tracing::warn!("lost the lease before recording the result")
             }
             None => {}
         }
@@ -520,6 +545,7 @@ impl Inner {
 
     /// Counts a job that ended and hurries its callback.
     fn ended(&self, job: &JobRecord, status: JobStatus) {
+        tracing::info!(%status, "job finished");
         let counter = match status {
             JobStatus::Succeeded => &self.stats.succeeded,
             JobStatus::Cancelled => &self.stats.cancelled,
@@ -553,7 +579,8 @@ impl Inner {
             match self.storage.claim_callbacks(room, hold).await {
                 Ok(due) => {
                     for job in due {
-                        in_flight.spawn(deliver(self.clone(), job));
+                        let span = tracing::info_span!("callback", job_id = %job.id);
+                        in_flight.spawn(deliver(self.clone(), job).instrument(span));
                     }
                 }
                 Err(e) => tracing::warn!(error = %e, "could not look for due callbacks"),
@@ -589,12 +616,12 @@ async fn heartbeat(
         match storage.heartbeat(&job_id, &token, lease).await {
             Ok(true) => {}
             Ok(false) => {
-                tracing::warn!(job = %job_id, "the job's lease was lost");
+                tracing::warn!("the job's lease was lost");
                 lost.cancel();
                 return;
             }
             // The lease may well still be ours: try again at the next beat.
-            Err(e) => tracing::warn!(job = %job_id, error = %e, "heartbeat failed"),
+            Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
         }
     }
 }
