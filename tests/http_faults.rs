@@ -437,3 +437,172 @@ async fn a_write_failing_half_way_leaves_nothing() {
     assert_eq!(r.status(), 204, "a finished job does not hold its capture");
     db.close().await;
 }
+
+/// A TCP proxy to PostgreSQL that can be cut (every connection dropped,
+/// the port closed: connections refused) and restored on the same port.
+struct Proxy {
+    port: u16,
+    target: std::net::SocketAddr,
+    task: std::sync::Mutex<Option<tokio::task::JoinHandle<()>>>,
+}
+
+impl Proxy {
+    async fn start(target: std::net::SocketAddr) -> Proxy {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let p = Proxy {
+            port,
+            target,
+            task: std::sync::Mutex::new(None),
+        };
+        p.serve(listener);
+        p
+    }
+
+    fn serve(&self, listener: tokio::net::TcpListener) {
+        let target = self.target;
+        let task = tokio::spawn(async move {
+            let mut conns = tokio::task::JoinSet::new();
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                conns.spawn(async move {
+                    if let Ok(mut out) = tokio::net::TcpStream::connect(target).await {
+                        let _ = tokio::io::copy_bidirectional(&mut inbound, &mut out).await;
+                    }
+                });
+            }
+        });
+        *self.task.lock().unwrap() = Some(task);
+    }
+
+    async fn cut(&self) {
+        let task = self.task.lock().unwrap().take();
+        if let Some(t) = task {
+            t.abort();
+            let _ = t.await;
+        }
+    }
+
+    async fn restore(&self) {
+        let listener = tokio::net::TcpListener::bind(("127.0.0.1", self.port))
+            .await
+            .unwrap();
+        self.serve(listener);
+    }
+}
+
+/// PostgreSQL going away at runtime (the service started fine): the same
+/// answers as above, and promptly: no call waits out sqlx's reconnect loop.
+#[tokio::test]
+async fn postgres_unreachable_at_runtime_then_back() {
+    let base = std::env::var("PORTLOC_TEST_DATABASE_URL")
+        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
+    let admin = sqlx::PgPool::connect(&base)
+        .await
+        .expect("PostgreSQL at PORTLOC_TEST_DATABASE_URL");
+    let schema = format!("t_faults_{:016x}", rand::random::<u64>());
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE SCHEMA {schema}")))
+        .execute(&admin)
+        .await
+        .unwrap();
+    let mut url = reqwest::Url::parse(&base).unwrap();
+    let target = std::net::ToSocketAddrs::to_socket_addrs(&(
+        url.host_str().unwrap().to_string(),
+        url.port().unwrap_or(5432),
+    ))
+    .unwrap()
+    .next()
+    .unwrap();
+    let proxy = Proxy::start(target).await;
+    url.set_host(Some("127.0.0.1")).unwrap();
+    url.set_port(Some(proxy.port)).unwrap();
+    let sep = if url.query().is_some() { '&' } else { '?' };
+    let db_url = format!("{url}{sep}options=-c%20search_path%3D{schema}");
+    let app = spawn_app_with(|c| {
+        c.database_url = Some(db_url.clone());
+        c.jobs.poll = Duration::from_millis(50);
+    })
+    .await;
+    let (_, scan) = request_parts("paper-front-s0");
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+
+    proxy.cut().await;
+    let t = Instant::now();
+    let r = app.client.get(app.url("/readyz")).send().await.unwrap();
+    let v = is_problem(r, 503, "storage-unavailable").await;
+    assert_eq!(v["storage"]["backend"], "postgres");
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    let t = Instant::now();
+    let r = app
+        .client
+        .post(app.url("/v1/locate"))
+        .header("content-type", "application/json")
+        .body(fixture("paper-front-s0"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["center_mm"]["x"].is_f64());
+    assert!(v.get("result_id").is_none_or(Value::is_null), "{v}");
+    assert!(t.elapsed() < Duration::from_secs(8), "{:?}", t.elapsed());
+    let t = Instant::now();
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-pg")
+        .json(&job_body(vec![json!({"label": "a", "scan": scan})]))
+        .send()
+        .await
+        .unwrap();
+    assert!(retry_after(&r) >= 1);
+    is_problem(r, 503, "storage-unavailable").await;
+    assert!(t.elapsed() < Duration::from_secs(8), "{:?}", t.elapsed());
+    let r = app
+        .client
+        .post(app.url("/v1/captures"))
+        .json(&scan)
+        .send()
+        .await
+        .unwrap();
+    is_problem(r, 503, "storage-unavailable").await;
+
+    proxy.restore().await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let r = app.client.get(app.url("/readyz")).send().await.unwrap();
+        if r.status() == 200 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "not ready again");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    assert_eq!(list(&app, "/v1/captures").await.len(), 1);
+    assert!(list(&app, "/v1/jobs").await.is_empty());
+    let r = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("idempotency-key", "k-pg")
+        .json(&job_body(vec![json!({"label": "a", "scan": scan})]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(poll_job(&app, &id).await["status"], "succeeded");
+    drop(app);
+    proxy.cut().await;
+    sqlx::query(sqlx::AssertSqlSafe(format!("DROP SCHEMA {schema} CASCADE")))
+        .execute(&admin)
+        .await
+        .unwrap();
+}
