@@ -107,6 +107,10 @@ pub struct Record {
     pub request: LocateRequest,
     /// The original body, when it carried an inline scan.
     pub body: Option<Bytes>,
+    /// The locate slot, held until the result is recorded: what waits for
+    /// the database counts against `max_concurrent_locates` too, so a slow
+    /// write sheds new work (503) instead of queueing it in memory.
+    pub permit: Option<tokio::sync::OwnedSemaphorePermit>,
 }
 
 /// How long a locate waits for its result to be recorded before it answers
@@ -122,6 +126,7 @@ async fn record_result(
     out: Result<LocateResponse, Problem>,
     t0: std::time::Instant,
 ) -> Result<LocateResponse, Problem> {
+    let _permit = rec.permit; // released once the result is recorded (or given up)
     let (outcome, response, confidence, engine_us) = match &out {
         Ok(r) => (
             "found",
@@ -202,7 +207,8 @@ async fn run(
     let limits = state.config.limits.scan_limits();
     let body_copy = bytes.clone();
     let joined = tokio::task::spawn_blocking(move || {
-        let _permit = permit;
+        // moved in: a client that goes away does not free the slot while the engine runs
+        let permit = permit;
         let t = std::time::Instant::now();
         let mut req: LocateRequest = api::decode_json(&bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
@@ -220,10 +226,10 @@ async fn run(
                     None => Ok(None),
                 }
             });
-        Ok::<_, Problem>((req, out))
+        Ok::<_, Problem>((req, out, permit))
     })
     .await;
-    let (req, out) = match joined {
+    let (req, out, permit) = match joined {
         Ok(Ok(x)) => x,
         Ok(Err(p)) => return (Err(p), None),
         Err(e) => {
@@ -243,6 +249,7 @@ async fn run(
                 Some(Record {
                     request: req,
                     body: Some(body_copy),
+                    permit: Some(permit),
                 }),
             )
         }
@@ -253,12 +260,14 @@ async fn run(
                 Some(Record {
                     request: req,
                     body: inline.then_some(body_copy),
+                    permit: Some(permit),
                 }),
             );
         }
         Ok(None) => {}
     }
-    // A stored capture.
+    // A stored capture: no slot is held while it is read.
+    drop(permit);
     let id = req.capture_id.clone().unwrap_or_default();
     let capture = match state.storage.get_capture(&id).await {
         Ok(Some(c)) => c,
@@ -281,20 +290,26 @@ async fn run(
         );
     };
     let opts = req.options();
-    let out = tokio::task::spawn_blocking(move || {
-        let _permit = permit;
-        let scan: ScanDto = api::decode_json(&capture.body)?;
-        let scan: crate::engine::Scan = scan.into();
-        api::locate(&scan, &opts, limits)
+    let joined = tokio::task::spawn_blocking(move || {
+        let permit = permit;
+        let out = api::decode_json::<ScanDto>(&capture.body).and_then(|scan| {
+            let scan: crate::engine::Scan = scan.into();
+            api::locate(&scan, &opts, limits)
+        });
+        (out, permit)
     })
-    .await
-    .unwrap_or_else(|e| {
-        Err(Problem::new(
-            Kind::Internal,
-            format!("the locate task failed: {e}"),
-        ))
-    })
-    .map(|mut r| {
+    .await;
+    let (out, permit) = match joined {
+        Ok((out, permit)) => (out, Some(permit)),
+        Err(e) => (
+            Err(Problem::new(
+                Kind::Internal,
+                format!("the locate task failed: {e}"),
+            )),
+            None,
+        ),
+    };
+    let out = out.map(|mut r| {
         r.diagnostics.capture_id = Some(id);
         r
     });
@@ -303,6 +318,7 @@ async fn run(
         Some(Record {
             request: req,
             body: None,
+            permit,
         }),
     )
 }
