@@ -606,3 +606,59 @@ async fn postgres_unreachable_at_runtime_then_back() {
         .await
         .unwrap();
 }
+
+/// A slow result write: the locate holds its slot until its result is
+/// recorded (a second locate is shed meanwhile, nothing queues behind the
+/// database), and waits for the record at most 2 s before answering
+/// without `result_id`.
+#[tokio::test]
+async fn a_slow_result_write_holds_the_slot_and_is_given_up_after_2_s() {
+    let dir = tempfile::tempdir().unwrap();
+    let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
+    let storage = FaultyStorage::new(real);
+    let app = spawn_app_on(storage.clone(), dir, |c| {
+        c.limits.max_concurrent_locates = 1
+    })
+    .await;
+    let post = || {
+        app.client
+            .post(app.url("/v1/locate"))
+            .header("content-type", "application/json")
+            .body(fixture("paper-front-s0"))
+            .send()
+    };
+    storage.set_delay(Duration::from_millis(1800));
+    storage.set_only(Fault::Slow, &["put_result"]);
+    let t = Instant::now();
+    let first = tokio::spawn(post());
+    // the engine is done well within a second; the record takes 1.8 s:
+    // meanwhile the only slot is still taken
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let r = post().await.unwrap();
+    assert!(t.elapsed() < Duration::from_millis(1800));
+    assert_eq!(retry_after(&r), 1);
+    is_problem(r, 503, "overloaded").await;
+    let r = first.await.unwrap().unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(
+        v["result_id"].is_string(),
+        "recorded within the budget: {v}"
+    );
+    assert!(t.elapsed() >= Duration::from_millis(1800));
+
+    // slower than the budget: the answer comes at ~2 s, without result_id
+    storage.set_delay(Duration::from_secs(6));
+    let t = Instant::now();
+    let r = post().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["center_mm"]["x"].is_f64());
+    assert!(v.get("result_id").is_none_or(Value::is_null), "{v}");
+    let took = t.elapsed();
+    assert!(
+        took >= Duration::from_secs(2) && took < Duration::from_secs(5),
+        "{took:?}"
+    );
+    storage.set(Fault::None);
+}

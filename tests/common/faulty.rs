@@ -21,6 +21,8 @@ pub enum Fault {
     /// The call reaches the database and commits, then its answer is lost
     /// (the connection dropped after the commit).
     AnswerLost,
+    /// The call goes through after a delay ([`FaultyStorage::set_delay`]).
+    Slow,
 }
 
 pub struct FaultyStorage {
@@ -30,6 +32,7 @@ pub struct FaultyStorage {
     only: Mutex<Vec<&'static str>>,
     /// Calls that failed.
     pub failed: AtomicU64,
+    delay_ms: AtomicU64,
 }
 
 impl FaultyStorage {
@@ -39,6 +42,7 @@ impl FaultyStorage {
             mode: AtomicU8::new(0),
             only: Mutex::new(Vec::new()),
             failed: AtomicU64::new(0),
+            delay_ms: AtomicU64::new(0),
         })
     }
 
@@ -53,12 +57,22 @@ impl FaultyStorage {
         self.mode.store(f as u8, Ordering::SeqCst);
     }
 
+    /// The delay of [`Fault::Slow`].
+    pub fn set_delay(&self, d: Duration) {
+        self.delay_ms.store(d.as_millis() as u64, Ordering::SeqCst);
+    }
+
+    async fn pause(&self) {
+        tokio::time::sleep(Duration::from_millis(self.delay_ms.load(Ordering::SeqCst))).await;
+    }
+
     fn fault(&self, call: &'static str) -> Fault {
         let f = match self.mode.load(Ordering::SeqCst) {
             0 => Fault::None,
             1 => Fault::Unreachable,
             2 => Fault::DiskFull,
-            _ => Fault::AnswerLost,
+            3 => Fault::AnswerLost,
+            _ => Fault::Slow,
         };
         let only = self.only.lock().unwrap();
         if f != Fault::None && (only.is_empty() || only.contains(&call)) {
@@ -92,6 +106,10 @@ macro_rules! guarded {
             Fault::AnswerLost => {
                 let _ = $call.await;
                 Err($self.error(Fault::AnswerLost))
+            }
+            Fault::Slow => {
+                $self.pause().await;
+                $call.await
             }
             f => Err($self.error(f)),
         }
