@@ -88,6 +88,52 @@ async fn a_saturated_service_sheds_load_with_retry_after() {
     }
 }
 
+/// A shed locate reads its body away (it is not kept) and answers 503 on a
+/// connection that stays open: the client's retry needs no reconnect, and the
+/// 503 is never lost to a reset of a connection closed under its body.
+#[tokio::test]
+async fn a_shed_locate_keeps_its_connection() {
+    let app = spawn_app_with(|c| c.limits.max_concurrent_locates = 1).await;
+    let _held = slow_upload(app.addr);
+    let addr = app.addr;
+    let body = fixture("paper-front-s0");
+    let (first, second) = tokio::task::spawn_blocking(move || {
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        loop {
+            let mut s = std::net::TcpStream::connect(addr).unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+            let read_answer = |s: &mut std::net::TcpStream| {
+                let mut buf = Vec::new();
+                let mut chunk = [0u8; 4096];
+                // headers and the (small) problem body
+                while !buf.windows(4).any(|w| w == b"\r\n\r\n") || !buf.ends_with(b"}") {
+                    let n = s.read(&mut chunk).unwrap();
+                    assert!(n > 0, "closed: {}", String::from_utf8_lossy(&buf));
+                    buf.extend_from_slice(&chunk[..n]);
+                }
+                String::from_utf8_lossy(&buf).to_string()
+            };
+            write!(s, "POST /v1/locate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len()).unwrap();
+            s.write_all(&body).unwrap();
+            let first = read_answer(&mut s);
+            if !first.starts_with("HTTP/1.1 503") {
+                assert!(std::time::Instant::now() < deadline, "never saturated");
+                continue;
+            }
+            write!(s, "GET /v1/info HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            return (first, read_answer(&mut s));
+        }
+    })
+    .await
+    .unwrap();
+    assert!(first.contains("retry-after: 1"), "{first}");
+    assert!(
+        !first.to_ascii_lowercase().contains("connection: close"),
+        "{first}"
+    );
+    assert!(second.starts_with("HTTP/1.1 200"), "{second}");
+}
+
 #[tokio::test]
 async fn a_request_that_takes_too_long_gets_408() {
     let app = spawn_app_with(|c| c.limits.request_timeout = Duration::from_millis(200)).await;

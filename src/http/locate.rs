@@ -38,6 +38,22 @@ pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<
     }
 }
 
+/// Reads and drops a body that will not be used (a shed locate), chunk by
+/// chunk, up to `limit` bytes and for at most [`DISCARD_BUDGET`]: the
+/// connection then stays open for the client's retry, instead of being
+/// closed under a body still arriving (which costs a reconnect and can reset
+/// the connection before the client reads the 503).
+async fn discard_body(body: Body, limit: usize) {
+    let mut body = Limited::new(body, limit);
+    let _ = tokio::time::timeout(DISCARD_BUDGET, async {
+        while let Some(Ok(_)) = body.frame().await {}
+    })
+    .await;
+}
+
+/// The longest a shed locate spends discarding its body.
+pub const DISCARD_BUDGET: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// Requires `application/json` (any charset).
 pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
     let ct = headers
@@ -195,6 +211,7 @@ async fn run(
     }
     // Bounded: past the cap a client is told to come back, nothing queues in memory.
     let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
+        discard_body(body, state.config.limits.max_body_bytes).await;
         return (
             Err(Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1)),
             None,
