@@ -48,6 +48,22 @@ pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<
     }
 }
 
+/// Reads and drops a body that will not be used (a shed locate), chunk by
+/// chunk, up to `limit` bytes and for at most [`DISCARD_BUDGET`]: the
+/// connection then stays open for the client's retry, instead of being
+/// closed under a body still arriving (which costs a reconnect and can reset
+/// the connection before the client reads the 503).
+async fn discard_body(body: Body, limit: usize) {
+    let mut body = Limited::new(body, limit);
+    let _ = tokio::time::timeout(DISCARD_BUDGET, async {
+        while let Some(Ok(_)) = body.frame().await {}
+    })
+    .await;
+}
+
+/// The longest a shed locate spends discarding its body.
+pub const DISCARD_BUDGET: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// Requires `application/json` (any charset).
 pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
     let ct = headers
@@ -117,16 +133,26 @@ pub struct Record {
     pub request: LocateRequest,
     /// The original body, when it carried an inline scan.
     pub body: Option<Bytes>,
+    /// The locate slot, held until the result is recorded: what waits for
+    /// the database counts against `max_concurrent_locates` too, so a slow
+    /// write sheds new work (503) instead of queueing it in memory.
+    pub permit: Option<tokio::sync::OwnedSemaphorePermit>,
 }
 
+/// How long a locate waits for its result to be recorded before it answers
+/// without it (storage down or congested: the answer is never held hostage).
+pub const RECORD_BUDGET: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Stores the result and puts its id into the answer. Storage being down
-/// does not stop a locate: the answer then has no `result_id`.
+/// (or slower than [`RECORD_BUDGET`]) does not stop a locate: the answer
+/// then has no `result_id`.
 async fn record_result(
     state: &AppState,
     rec: Record,
     out: Result<LocateResponse, Problem>,
     t0: std::time::Instant,
 ) -> Result<LocateResponse, Problem> {
+    let _permit = rec.permit; // released once the result is recorded (or given up)
     let (outcome, response, confidence, engine_us) = match &out {
         Ok(r) => (
             "found",
@@ -162,7 +188,11 @@ async fn record_result(
         engine_us,
         total_us: Some(t0.elapsed().as_micros() as u64),
     };
-    match state.storage.put_result(new).await {
+    let stored = match tokio::time::timeout(RECORD_BUDGET, state.storage.put_result(new)).await {
+        Ok(r) => r.map_err(|e| e.to_string()),
+        Err(_) => Err(format!("no answer within {} ms", RECORD_BUDGET.as_millis())),
+    };
+    match stored {
         Ok(meta) => match out {
             Ok(mut r) => {
                 r.result_id = Some(meta.id);
@@ -174,7 +204,7 @@ async fn record_result(
             }
         },
         Err(e) => {
-            tracing::warn!(error = %e, "the result could not be stored");
+            tracing::warn!(error = %e, "the result could not be stored; answering without result_id");
             metrics::counter!("portloc_results_store_failures_total").increment(1);
             out
         }
@@ -191,6 +221,7 @@ async fn run(
     }
     // Bounded: past the cap a client is told to come back, nothing queues in memory.
     let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
+        discard_body(body, state.config.limits.max_body_bytes).await;
         return (
             Err(Problem::new(Kind::Overloaded, "all locate slots are busy").retry_after(1)),
             None,
@@ -203,7 +234,8 @@ async fn run(
     let limits = state.config.limits.scan_limits();
     let body_copy = bytes.clone();
     let joined = tokio::task::spawn_blocking(move || {
-        let _permit = permit;
+        // moved in: a client that goes away does not free the slot while the engine runs
+        let permit = permit;
         let t = std::time::Instant::now();
         let mut req: LocateRequest = api::decode_json(&bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
@@ -221,10 +253,10 @@ async fn run(
                     None => Ok(None),
                 }
             });
-        Ok::<_, Problem>((req, out))
+        Ok::<_, Problem>((req, out, permit))
     })
     .await;
-    let (req, out) = match joined {
+    let (req, out, permit) = match joined {
         Ok(Ok(x)) => x,
         Ok(Err(p)) => return (Err(p), None),
         Err(e) => {
@@ -244,6 +276,7 @@ async fn run(
                 Some(Record {
                     request: req,
                     body: Some(body_copy),
+                    permit: Some(permit),
                 }),
             )
         }
@@ -254,12 +287,14 @@ async fn run(
                 Some(Record {
                     request: req,
                     body: inline.then_some(body_copy),
+                    permit: Some(permit),
                 }),
             );
         }
         Ok(None) => {}
     }
-    // A stored capture.
+    // A stored capture: no slot is held while it is read.
+    drop(permit);
     let id = req.capture_id.clone().unwrap_or_default();
     let capture = match state.storage.get_capture(&id).await {
         Ok(Some(c)) => c,
@@ -282,20 +317,26 @@ async fn run(
         );
     };
     let opts = req.options();
-    let out = tokio::task::spawn_blocking(move || {
-        let _permit = permit;
-        let scan: ScanDto = api::decode_json(&capture.body)?;
-        let scan: crate::engine::Scan = scan.into();
-        api::locate(&scan, &opts, limits)
+    let joined = tokio::task::spawn_blocking(move || {
+        let permit = permit;
+        let out = api::decode_json::<ScanDto>(&capture.body).and_then(|scan| {
+            let scan: crate::engine::Scan = scan.into();
+            api::locate(&scan, &opts, limits)
+        });
+        (out, permit)
     })
-    .await
-    .unwrap_or_else(|e| {
-        Err(Problem::new(
-            Kind::Internal,
-            format!("the locate task failed: {e}"),
-        ))
-    })
-    .map(|mut r| {
+    .await;
+    let (out, permit) = match joined {
+        Ok((out, permit)) => (out, Some(permit)),
+        Err(e) => (
+            Err(Problem::new(
+                Kind::Internal,
+                format!("the locate task failed: {e}"),
+            )),
+            None,
+        ),
+    };
+    let out = out.map(|mut r| {
         r.diagnostics.capture_id = Some(id);
         r
     });
@@ -304,6 +345,7 @@ async fn run(
         Some(Record {
             request: req,
             body: None,
+            permit,
         }),
     )
 }
