@@ -99,7 +99,7 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
         (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid values, port-not-found or reference-not-found", body = Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Saturated: retry after Retry-After", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Saturated (overloaded), or the storage is down for a capture_id locate (storage-unavailable): retry after Retry-After", body = Problem, content_type = "application/problem+json"),
     )
 )]
 pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Body) -> Response {

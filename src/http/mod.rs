@@ -504,7 +504,8 @@ async fn healthz() -> &'static str {
 
 #[utoipa::path(get, path = "/readyz", tag = "ops", security(()), responses(
     (status = 200, description = "Ready: storage and workers up", body = crate::api::dto::Readiness),
-    (status = 503, description = "Not ready; locate with an inline scan may still work", body = crate::api::dto::Readiness)))]
+    (status = 503, description = "Not ready: a storage-unavailable problem with `Retry-After`; its extra members `state` (`degraded`), `storage`, `workers` and `locate` are those of the ready answer. Locate with an inline scan still works", body = crate::problem::Problem, content_type = "application/problem+json",
+        headers(("Retry-After" = u32, description = "Seconds to wait before asking again")))))]
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = tokio::time::timeout(std::time::Duration::from_secs(2), state.storage.ping()).await;
     let db_ok = matches!(db, Ok(Ok(())));
