@@ -57,6 +57,50 @@ fn options(clock: &Arc<ManualClock>) -> StorageOptions {
         max_connections: 8,
         // Generous, because paused tokio time runs ahead while a query is in flight.
         acquire_timeout: Duration::from_secs(3600),
+        // the default: results skip the fsync (the other path is below)
+        results_fsync: false,
+    }
+}
+
+/// Results with `results_fsync` on (the suite runs with it off): stored and
+/// read back alike on both backends, and the writer stays usable after.
+#[tokio::test]
+async fn results_with_fsync_on_are_stored_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let clock = Arc::new(ManualClock::default());
+    let sqlite = SqliteStorage::open_with(
+        dir.path().join("data"),
+        StorageOptions {
+            results_fsync: true,
+            ..options(&clock)
+        },
+    )
+    .await
+    .unwrap();
+    let url =
+        std::env::var("PORTLOC_TEST_DATABASE_URL").unwrap_or_else(|_| DEFAULT_PG_URL.to_string());
+    let pg = Harness::postgres().await;
+    let pg_fsync = PgStorage::connect_with(
+        url.parse::<PgConnectOptions>()
+            .unwrap()
+            .options([("search_path", pg.pg_schema.as_ref().unwrap().1.as_str())]),
+        StorageOptions {
+            results_fsync: true,
+            ..options(&clock)
+        },
+    )
+    .await
+    .unwrap();
+    for storage in [&sqlite as &dyn Storage, &pg_fsync] {
+        let meta = storage
+            .put_result(located(None, Some(b"{\"scan\":1}")))
+            .await
+            .unwrap();
+        let got = storage.get_result(&meta.id).await.unwrap().expect("stored");
+        assert_eq!(got.meta.id, meta.id);
+        assert_eq!(got.scan.as_deref(), Some(&b"{\"scan\":1}"[..]));
+        // and the writer takes the next write
+        storage.put_result(located(None, None)).await.unwrap();
     }
 }
 
