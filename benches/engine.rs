@@ -1,7 +1,12 @@
 //! Engine benchmarks on the paper capture (145 rotations × ~360 samples,
 //! ~1.1 MB of JSON): both methods alone, the serde floor, the service's
-//! decode (plain serde_json first) against the path-tracking one, and
+//! decode (plain serde_json first) against the path-tracking one, the same
+//! request as CBOR (ciborium into LocateRequest: the CBOR floor), and
 //! parse + locate. `bench/run` measures the same through the HTTP server.
+//!
+//! `floor_cbor_parse` (ciborium 0.2.2): 8.9 ms against `floor_serde_parse`'s
+//! 3.0 ms on this machine (`cargo bench --bench engine -- floor_`): CBOR
+//! through ciborium is slower than JSON, so the service takes JSON only.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use portloc::api::{self, dto::LocateRequest};
@@ -32,6 +37,11 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("floor_serde_parse", |b| {
         b.iter(|| serde_json::from_slice::<LocateRequest>(black_box(&body)).unwrap())
+    });
+    let mut cbor = Vec::new();
+    ciborium::into_writer(&req, &mut cbor).unwrap();
+    g.bench_function("floor_cbor_parse", |b| {
+        b.iter(|| ciborium::from_reader::<LocateRequest, _>(black_box(&cbor[..])).unwrap())
     });
     g.bench_function("decode_json", |b| {
         b.iter(|| api::decode_json::<LocateRequest>(black_box(&body)).unwrap())

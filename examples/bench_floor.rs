@@ -8,6 +8,9 @@
 //!   did before it decoded plainly first),
 //! - `decode_us`: `portloc::api::decode_json` (what the service does now),
 //! - `locate_inline_us`: decode plus the engine, as the service's blocking task,
+//! - `cbor_floor_us`: the same request re-encoded as CBOR (`cbor_bytes`)
+//!   into `LocateRequest` with `ciborium::from_reader`, the CBOR floor (the
+//!   service takes JSON only: this is what CBOR would cost),
 //!
 //! and the floor's throughput in bodies per second with 1 and 2 threads.
 
@@ -61,6 +64,9 @@ fn main() {
         black_box(api::locate_inline(&body, Default::default()).unwrap());
     }
     let body = &body[..];
+    let mut cbor = Vec::new();
+    ciborium::into_writer(&api::decode_json::<LocateRequest>(body).unwrap(), &mut cbor).unwrap();
+    let cbor = &cbor[..];
     let m = medians_us(
         n,
         &mut [
@@ -78,14 +84,19 @@ fn main() {
             &mut || {
                 black_box(api::locate_inline(black_box(body), Default::default()).unwrap());
             },
+            &mut || {
+                black_box(ciborium::from_reader::<LocateRequest, _>(black_box(cbor)).unwrap());
+            },
         ],
     );
     let (floor, tracked, decode, inline) = (m[0], m[1], m[2], m[3]);
+    let cbor_floor = m[4];
     let per = (n / 2).max(20);
     let tp1 = throughput(body, 1, per);
     let tp2 = throughput(body, 2, per);
     println!(
-        "{{\"file\": {path:?}, \"bytes\": {}, \"floor_us\": {floor:.1}, \"tracked_us\": {tracked:.1}, \"decode_us\": {decode:.1}, \"locate_inline_us\": {inline:.1}, \"floor_per_s_1t\": {tp1:.1}, \"floor_per_s_2t\": {tp2:.1}}}",
-        body.len()
+        "{{\"file\": {path:?}, \"bytes\": {}, \"floor_us\": {floor:.1}, \"tracked_us\": {tracked:.1}, \"decode_us\": {decode:.1}, \"locate_inline_us\": {inline:.1}, \"floor_per_s_1t\": {tp1:.1}, \"floor_per_s_2t\": {tp2:.1}, \"cbor_bytes\": {}, \"cbor_floor_us\": {cbor_floor:.1}}}",
+        body.len(),
+        cbor.len()
     );
 }
