@@ -10,6 +10,7 @@ use utoipa::ToSchema;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
     InvalidJson,
+    InvalidCbor,
     InvalidCapture,
     InvalidParameter,
     UnsupportedMediaType,
@@ -31,8 +32,9 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 19] = [
+    pub const ALL: [Kind; 20] = [
         Kind::InvalidJson,
+        Kind::InvalidCbor,
         Kind::InvalidCapture,
         Kind::InvalidParameter,
         Kind::UnsupportedMediaType,
@@ -56,6 +58,7 @@ impl Kind {
     pub fn slug(self) -> &'static str {
         match self {
             Kind::InvalidJson => "invalid-json",
+            Kind::InvalidCbor => "invalid-cbor",
             Kind::InvalidCapture => "invalid-capture",
             Kind::InvalidParameter => "invalid-parameter",
             Kind::UnsupportedMediaType => "unsupported-media-type",
@@ -83,7 +86,10 @@ impl Kind {
 
     pub fn status(self) -> u16 {
         match self {
-            Kind::InvalidJson | Kind::InvalidCapture | Kind::InvalidParameter => 400,
+            Kind::InvalidJson
+            | Kind::InvalidCbor
+            | Kind::InvalidCapture
+            | Kind::InvalidParameter => 400,
             Kind::UnsupportedMediaType => 415,
             Kind::ValidationFailed
             | Kind::PortNotFound
@@ -105,6 +111,7 @@ impl Kind {
     pub fn title(self) -> &'static str {
         match self {
             Kind::InvalidJson => "The body is not valid JSON for this request",
+            Kind::InvalidCbor => "The body is not valid CBOR for this request",
             Kind::InvalidCapture => "The capture text could not be parsed",
             Kind::InvalidParameter => "A query or path parameter could not be decoded",
             Kind::UnsupportedMediaType => "Unsupported content type",
@@ -129,9 +136,10 @@ impl Kind {
     pub fn describe(self) -> &'static str {
         match self {
             Kind::InvalidJson => "The body could not be decoded: bad syntax, a wrong type, a missing or an unknown field. `pointer` names the field.",
+            Kind::InvalidCbor => "An application/cbor body could not be decoded: malformed CBOR (`detail` gives the byte offset), a wrong type, a missing or an unknown field (`pointer` names the field).",
             Kind::InvalidCapture => "A CSV, ultra_simple or rosbridge body has a malformed line: `line` and `column` name it.",
             Kind::InvalidParameter => "A query or path parameter has the wrong type, is unknown, repeated or missing. `parameter` names it and `pointer` is `/<name>`.",
-            Kind::UnsupportedMediaType => "Send application/json (or text/csv where a route says so).",
+            Kind::UnsupportedMediaType => "Send application/json (or application/cbor, or text/csv, where a route says so).",
             Kind::ValidationFailed => "A value is out of range or inconsistent (NaN, lengths that differ, an angle outside [0, 360], a negative distance). `pointer` names it.",
             Kind::PortNotFound => "The scan holds no port, or none wholly inside the scanned heights and window. The arm must not move. `reason` says why.",
             Kind::ReferenceNotFound => "No flat reference plane was found in reference.window_deg, so the yaw cannot be corrected.",

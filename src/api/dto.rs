@@ -23,19 +23,95 @@ pub enum AngleDirectionDto {
 #[serde(deny_unknown_fields)]
 pub struct SensorDto {
     /// Optical centre, world x (mm).
+    #[serde(deserialize_with = "num")]
     pub x_mm: f64,
     /// Optical centre, world y (mm).
+    #[serde(deserialize_with = "num")]
     pub y_mm: f64,
     /// World bearing of the scanner's 0° mark, counter-clockwise from +x.
+    #[serde(deserialize_with = "num")]
     pub yaw_deg: f64,
     #[serde(default)]
     pub angle_direction: AngleDirectionDto,
     /// 1-sigma of the scan plane's unknown tilt (default 0.02°): enters the uncertainty.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub tilt_sigma_deg: Option<f64>,
     /// 1-sigma of the slide position (default 0.05 mm): enters the uncertainty.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub position_sigma_mm: Option<f64>,
+}
+
+/// A number as `f64`. JSON decodes as before (`f64`'s own visitor); a
+/// binary format (CBOR) may carry a float of any width or an integer, and
+/// its `deserialize_f64` takes floats only, so it is asked for any value.
+struct Num(f64);
+
+impl<'de> Deserialize<'de> for Num {
+    #[inline]
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Num, D::Error> {
+        if d.is_human_readable() {
+            return f64::deserialize(d).map(Num);
+        }
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Num;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number")
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<Num, E> {
+                Ok(Num(v))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+            fn visit_i128<E>(self, v: i128) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+            fn visit_u128<E>(self, v: u128) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+fn num<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Num::deserialize(d).map(|n| n.0)
+}
+
+fn opt_num<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    Option::<Num>::deserialize(d).map(|o| o.map(|n| n.0))
+}
+
+fn pair<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+    <[Num; 2]>::deserialize(d).map(|[a, b]| [a.0, b.0])
+}
+
+fn opt_pair<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f64; 2]>, D::Error> {
+    Option::<[Num; 2]>::deserialize(d).map(|o| o.map(|[a, b]| [a.0, b.0]))
+}
+
+fn nums<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    struct V;
+    impl<'de> serde::de::Visitor<'de> for V {
+        type Value = Vec<f64>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a sequence")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(512));
+            while let Some(Num(v)) = seq.next_element::<Num>()? {
+                out.push(v);
+            }
+            Ok(out)
+        }
+    }
+    d.deserialize_seq(V)
 }
 
 /// Distances where `null` means no return, decoded straight into `Vec<f64>`
@@ -49,8 +125,8 @@ fn nullable_distances<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Er
         }
         fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
             let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(512));
-            while let Some(v) = seq.next_element::<Option<f64>>()? {
-                out.push(v.unwrap_or(0.0));
+            while let Some(v) = seq.next_element::<Option<Num>>()? {
+                out.push(v.map_or(0.0, |n| n.0));
             }
             Ok(out)
         }
@@ -63,8 +139,10 @@ fn nullable_distances<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Er
 #[serde(deny_unknown_fields)]
 pub struct LayerDto {
     /// Height of the scan plane (mm).
+    #[serde(deserialize_with = "num")]
     pub z_mm: f64,
     /// Scan angles in [0, 360] degrees, in any order.
+    #[serde(deserialize_with = "nums")]
     pub angle_deg: Vec<f64>,
     /// Distances (mm); 0 or null means no return.
     #[serde(deserialize_with = "nullable_distances")]
@@ -98,9 +176,11 @@ pub enum MethodDto {
 pub struct PortDto {
     /// Scan-angle window [lo, hi] holding the port. Without it, fit searches all around.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_pair")]
     pub window_deg: Option<[f64; 2]>,
     /// Nominal radius: a prior for the fit and a check on what is found.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub radius_mm: Option<f64>,
 }
 
@@ -108,9 +188,11 @@ pub struct PortDto {
 #[serde(deny_unknown_fields)]
 pub struct ReferenceDto {
     /// Scan angles [lo, hi] where the foot of the perpendicular to the reference plane is searched.
+    #[serde(deserialize_with = "pair")]
     pub window_deg: [f64; 2],
     /// Where that foot is seen with the nominal yaw.
     #[serde(default = "default_ideal")]
+    #[serde(deserialize_with = "num")]
     pub ideal_deg: f64,
 }
 
@@ -142,9 +224,11 @@ pub enum YawLayerDto {
 pub struct PaperOptionsDto {
     /// Eq. (2)/(3) range jump into the hole (default 15 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub jump_mm: Option<f64>,
     /// Eq. (4)/(5) flatness of the adjacent layer (default 10 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub flat_mm: Option<f64>,
     /// Which rotation of each height is used (default 0, the first).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -167,6 +251,7 @@ pub struct LocateOptions {
     pub reference: Option<ReferenceDto>,
     /// What `confidence` refers to (default 5 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub tolerance_mm: Option<f64>,
     /// Tunables of method "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -190,6 +275,7 @@ pub struct LocateRequest {
     pub reference: Option<ReferenceDto>,
     /// What `confidence` refers to (default 5 mm).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
     pub tolerance_mm: Option<f64>,
     /// Tunables of method "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -29,29 +29,7 @@ pub fn decode_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Pr
 fn decode_json_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     let value = serde_path_to_error::deserialize(de).map_err(|e| {
-        let mut segs: Vec<String> = e
-            .path()
-            .iter()
-            .filter_map(|s| match s {
-                serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
-                serde_path_to_error::Segment::Map { key } => Some(key.clone()),
-                serde_path_to_error::Segment::Enum { variant } => Some(variant.clone()),
-                serde_path_to_error::Segment::Unknown => None,
-            })
-            .collect();
-        let msg = e.inner().to_string();
-        // "unknown field `tolerence_mm`, expected ...": point at the field itself
-        if let Some(rest) = msg.strip_prefix("unknown field `") {
-            if let Some(name) = rest.split('`').next() {
-                if segs.last().map(String::as_str) != Some(name) {
-                    segs.push(name.to_string());
-                }
-            }
-        }
-        let segs_ref: Vec<&str> = segs.iter().map(|s| s.as_str()).collect();
-        let ptr = pointer(&segs_ref);
-        let ptr = if ptr.is_empty() { "".to_string() } else { ptr };
-        let mut p = Problem::at(Kind::InvalidJson, ptr, msg);
+        let mut p = path_problem(Kind::InvalidJson, e.path(), e.inner().to_string());
         if e.inner().is_eof() || e.inner().is_syntax() {
             p.detail = format!("malformed JSON: {}", e.inner());
         }
@@ -59,6 +37,121 @@ fn decode_json_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T
     })?;
     // trailing garbage
     Ok(value)
+}
+
+/// A problem of `kind` at the pointer of a serde path; for an unknown
+/// field the pointer names the field itself.
+fn path_problem(kind: Kind, path: &serde_path_to_error::Path, msg: String) -> Problem {
+    let mut segs: Vec<String> = path
+        .iter()
+        .filter_map(|s| match s {
+            serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
+            serde_path_to_error::Segment::Map { key } => Some(key.clone()),
+            serde_path_to_error::Segment::Enum { variant } => Some(variant.clone()),
+            serde_path_to_error::Segment::Unknown => None,
+        })
+        .collect();
+    // "unknown field `tolerence_mm`, expected ...": point at the field itself
+    if let Some(rest) = msg.strip_prefix("unknown field `") {
+        if let Some(name) = rest.split('`').next() {
+            if segs.last().map(String::as_str) != Some(name) {
+                segs.push(name.to_string());
+            }
+        }
+    }
+    let segs_ref: Vec<&str> = segs.iter().map(|s| s.as_str()).collect();
+    Problem::at(kind, pointer(&segs_ref), msg)
+}
+
+/// Decodes an `application/cbor` body into `T`, the same DTOs as JSON:
+/// floats of any width (half, single, double) and integers where a number
+/// is expected. Malformed CBOR is a 400 `invalid-cbor` naming the byte
+/// offset; a wrong type or an unknown field one with a JSON pointer (the
+/// body is then decoded again with the path tracked, as for JSON).
+pub fn decode_cbor<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
+    let mut rest = bytes;
+    match ciborium::from_reader::<T, _>(&mut rest) {
+        Ok(v) if rest.is_empty() => Ok(v),
+        Ok(_) => Err(Problem::new(
+            Kind::InvalidCbor,
+            format!(
+                "malformed CBOR: {} trailing bytes after the request at byte {}",
+                rest.len(),
+                bytes.len() - rest.len()
+            ),
+        )),
+        Err(ciborium::de::Error::Semantic(..)) => decode_cbor_tracked(bytes),
+        Err(ciborium::de::Error::Syntax(at)) => Err(Problem::new(
+            Kind::InvalidCbor,
+            format!("malformed CBOR at byte {at}"),
+        )),
+        Err(ciborium::de::Error::Io(e)) => Err(Problem::new(
+            Kind::InvalidCbor,
+            format!("malformed CBOR: the body ends early ({e})"),
+        )),
+        Err(ciborium::de::Error::RecursionLimitExceeded) => Err(Problem::new(
+            Kind::InvalidCbor,
+            "malformed CBOR: nested too deeply",
+        )),
+    }
+}
+
+/// The wire format of a request body.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodyFormat {
+    Json,
+    Cbor,
+}
+
+/// Decodes a body in `format`.
+pub fn decode<T: serde::de::DeserializeOwned>(
+    format: BodyFormat,
+    bytes: &[u8],
+) -> Result<T, Problem> {
+    match format {
+        BodyFormat::Json => decode_json(bytes),
+        BodyFormat::Cbor => decode_cbor(bytes),
+    }
+}
+
+/// Decodes a stored request body, JSON or CBOR: a JSON request is an
+/// object (`{` after any whitespace), a CBOR one a map (major type 5).
+pub fn decode_stored<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
+    match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+        Some(b) if b >> 5 == 5 => decode_cbor(bytes),
+        _ => decode_json(bytes),
+    }
+}
+
+/// What the tracked CBOR pass leaves: the path of the first error.
+struct Tracked<T>(Result<T, Problem>);
+
+impl<'de, T: serde::Deserialize<'de>> serde::Deserialize<'de> for Tracked<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(Tracked(serde_path_to_error::deserialize(d).map_err(|e| {
+            path_problem(
+                Kind::InvalidCbor,
+                e.path(),
+                semantic_msg(e.inner().to_string()),
+            )
+        })))
+    }
+}
+
+/// ciborium displays its errors as `Semantic(None, "invalid type: ...")`:
+/// the message alone.
+fn semantic_msg(s: String) -> String {
+    match (s.strip_prefix("Semantic("), s.find('"'), s.rfind('"')) {
+        (Some(_), Some(a), Some(b)) if a < b => s[a + 1..b].replace("\\\"", "\""),
+        _ => s,
+    }
+}
+
+fn decode_cbor_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
+    match ciborium::from_reader::<Tracked<T>, _>(bytes) {
+        Ok(Tracked(r)) => r,
+        Err(e) => Err(Problem::new(Kind::InvalidCbor, format!("{e:?}"))),
+    }
 }
 
 /// The engine configuration for a set of options.

@@ -50,10 +50,26 @@ pub async fn read_body(headers: &HeaderMap, body: Body, limit: usize) -> Result<
 
 /// Requires `application/json` (any charset).
 pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
-    let ct = headers
+    match body_format(headers) {
+        Ok(api::BodyFormat::Json) => Ok(()),
+        _ => Err(Problem::new(
+            Kind::UnsupportedMediaType,
+            format!("expected application/json, got {:?}", content_type(headers)),
+        )),
+    }
+}
+
+fn content_type(headers: &HeaderMap) -> &str {
+    headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .unwrap_or("");
+        .unwrap_or("")
+}
+
+/// `application/json` (any charset, or `+json`) or `application/cbor`
+/// (or `+cbor`); any other content type is a 415.
+pub fn body_format(headers: &HeaderMap) -> Result<api::BodyFormat, Problem> {
+    let ct = content_type(headers);
     let mime = ct
         .split(';')
         .next()
@@ -61,11 +77,15 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
         .trim()
         .to_ascii_lowercase();
     if mime == "application/json" || (mime.starts_with("application/") && mime.ends_with("+json")) {
-        Ok(())
+        Ok(api::BodyFormat::Json)
+    } else if mime == "application/cbor"
+        || (mime.starts_with("application/") && mime.ends_with("+cbor"))
+    {
+        Ok(api::BodyFormat::Cbor)
     } else {
         Err(Problem::new(
             Kind::UnsupportedMediaType,
-            format!("expected application/json, got {ct:?}"),
+            format!("expected application/json or application/cbor, got {ct:?}"),
         ))
     }
 }
@@ -75,13 +95,19 @@ pub fn require_json(headers: &HeaderMap) -> Result<(), Problem> {
     post,
     path = "/v1/locate",
     tag = "locate",
-    request_body(content = LocateRequest, content_type = "application/json"),
+    request_body(
+        description = "The request as JSON, or the same fields as CBOR (RFC 8949): numbers may be floats of any width or integers, a null distance means no return",
+        content(
+            (LocateRequest = "application/json"),
+            (LocateRequest = "application/cbor"),
+        )
+    ),
     responses(
         (status = 200, description = "The port", body = LocateResponse),
-        (status = 400, description = "Malformed JSON, a wrong type, an unknown field", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON or CBOR, a wrong type, an unknown field", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "Unknown capture_id", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Neither JSON nor CBOR", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid values, port-not-found or reference-not-found", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "Saturated: retry after Retry-After", body = Problem, content_type = "application/problem+json"),
     )
@@ -186,9 +212,10 @@ async fn run(
     headers: HeaderMap,
     body: Body,
 ) -> (Result<LocateResponse, Problem>, Option<Record>) {
-    if let Err(p) = require_json(&headers) {
-        return (Err(p), None);
-    }
+    let format = match body_format(&headers) {
+        Ok(f) => f,
+        Err(p) => return (Err(p), None),
+    };
     // Bounded: past the cap a client is told to come back, nothing queues in memory.
     let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
         return (
@@ -205,7 +232,7 @@ async fn run(
     let joined = tokio::task::spawn_blocking(move || {
         let _permit = permit;
         let t = std::time::Instant::now();
-        let mut req: LocateRequest = api::decode_json(&bytes)?;
+        let mut req: LocateRequest = api::decode(format, &bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
         let scan = req.scan.take();
         let out =

@@ -178,7 +178,7 @@ pub async fn result_plot(
         ))
     })?;
     let scan_dto: ScanDto = if let Some(body) = &r.scan {
-        let req: LocateRequest = api::decode_json(body)?;
+        let req: LocateRequest = api::decode_stored(body)?;
         req.scan.ok_or_else(|| {
             ProblemResponse(Problem::new(
                 Kind::Conflict,
