@@ -4,9 +4,12 @@
 //! request as CBOR (ciborium into LocateRequest: the CBOR floor), and
 //! parse + locate. `bench/run` measures the same through the HTTP server.
 //!
-//! `floor_cbor_parse` (ciborium 0.2.2): 8.9 ms against `floor_serde_parse`'s
-//! 3.0 ms on this machine (`cargo bench --bench engine -- floor_`): CBOR
-//! through ciborium is slower than JSON, so the service takes JSON only.
+//! `floor_cbor_parse` is ciborium 0.2.2 into LocateRequest, on the body
+//! ciborium writes (floats shrunk to half or single where exact, ~0.53 MB);
+//! `decode_cbor` the service's decode (minicbor-serde) of that body and
+//! `decode_cbor_all_f64` of the body minicbor-serde writes (every float a
+//! double, ~1.04 MB). ciborium was measured slower than serde_json, so the
+//! service decodes CBOR with minicbor-serde.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use portloc::api::{self, dto::LocateRequest};
@@ -42,6 +45,13 @@ fn bench(c: &mut Criterion) {
     ciborium::into_writer(&req, &mut cbor).unwrap();
     g.bench_function("floor_cbor_parse", |b| {
         b.iter(|| ciborium::from_reader::<LocateRequest, _>(black_box(&cbor[..])).unwrap())
+    });
+    g.bench_function("decode_cbor", |b| {
+        b.iter(|| api::decode_cbor::<LocateRequest>(black_box(&cbor)).unwrap())
+    });
+    let cbor_f64 = minicbor_serde::to_vec(&req).unwrap();
+    g.bench_function("decode_cbor_all_f64", |b| {
+        b.iter(|| api::decode_cbor::<LocateRequest>(black_box(&cbor_f64)).unwrap())
     });
     g.bench_function("decode_json", |b| {
         b.iter(|| api::decode_json::<LocateRequest>(black_box(&body)).unwrap())

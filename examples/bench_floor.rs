@@ -9,8 +9,9 @@
 //! - `decode_us`: `portloc::api::decode_json` (what the service does now),
 //! - `locate_inline_us`: decode plus the engine, as the service's blocking task,
 //! - `cbor_floor_us`: the same request re-encoded as CBOR (`cbor_bytes`)
-//!   into `LocateRequest` with `ciborium::from_reader`, the CBOR floor (the
-//!   service takes JSON only: this is what CBOR would cost),
+//!   into `LocateRequest` with `ciborium::from_reader`,
+//! - `cbor_decode_us`: `portloc::api::decode_cbor` (minicbor-serde: what the
+//!   service does for an `application/cbor` body) of the same body,
 //!
 //! and the floor's throughput in bodies per second with 1 and 2 threads.
 
@@ -87,15 +88,18 @@ fn main() {
             &mut || {
                 black_box(ciborium::from_reader::<LocateRequest, _>(black_box(cbor)).unwrap());
             },
+            &mut || {
+                black_box(api::decode_cbor::<LocateRequest>(black_box(cbor)).unwrap());
+            },
         ],
     );
     let (floor, tracked, decode, inline) = (m[0], m[1], m[2], m[3]);
-    let cbor_floor = m[4];
+    let (cbor_floor, cbor_decode) = (m[4], m[5]);
     let per = (n / 2).max(20);
     let tp1 = throughput(body, 1, per);
     let tp2 = throughput(body, 2, per);
     println!(
-        "{{\"file\": {path:?}, \"bytes\": {}, \"floor_us\": {floor:.1}, \"tracked_us\": {tracked:.1}, \"decode_us\": {decode:.1}, \"locate_inline_us\": {inline:.1}, \"floor_per_s_1t\": {tp1:.1}, \"floor_per_s_2t\": {tp2:.1}, \"cbor_bytes\": {}, \"cbor_floor_us\": {cbor_floor:.1}}}",
+        "{{\"file\": {path:?}, \"bytes\": {}, \"floor_us\": {floor:.1}, \"tracked_us\": {tracked:.1}, \"decode_us\": {decode:.1}, \"locate_inline_us\": {inline:.1}, \"floor_per_s_1t\": {tp1:.1}, \"floor_per_s_2t\": {tp2:.1}, \"cbor_bytes\": {}, \"cbor_floor_us\": {cbor_floor:.1}, \"cbor_decode_us\": {cbor_decode:.1}}}",
         body.len(),
         cbor.len()
     );

@@ -1,5 +1,5 @@
-//! Re-encodes a JSON locate request as CBOR, to measure what decoding CBOR
-//! would cost (the service takes JSON only):
+//! Re-encodes a JSON locate request as CBOR, for `bench/run` and by hand
+//! (`POST /v1/locate` takes `application/cbor`):
 //!
 //! `cargo run --release --example to_cbor -- IN.json OUT.cbor`
 //!

@@ -65,34 +65,23 @@ fn path_problem(kind: Kind, path: &serde_path_to_error::Path, msg: String) -> Pr
 
 /// Decodes an `application/cbor` body into `T`, the same DTOs as JSON:
 /// floats of any width (half, single, double) and integers where a number
-/// is expected. Malformed CBOR is a 400 `invalid-cbor` naming the byte
-/// offset; a wrong type or an unknown field one with a JSON pointer (the
-/// body is then decoded again with the path tracked, as for JSON).
+/// is expected. minicbor-serde, which decodes the paper capture several
+/// times faster than serde_json its JSON (ciborium is slower than JSON:
+/// see benches/engine.rs). A failure is a 400 `invalid-cbor`, decoded again
+/// with the path tracked for a JSON pointer (malformed CBOR: where it broke).
 pub fn decode_cbor<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
-    let mut rest = bytes;
-    match ciborium::from_reader::<T, _>(&mut rest) {
-        Ok(v) if rest.is_empty() => Ok(v),
+    let mut de = minicbor_serde::Deserializer::new(bytes);
+    match T::deserialize(&mut de) {
+        Ok(v) if de.decoder().position() == bytes.len() => Ok(v),
         Ok(_) => Err(Problem::new(
             Kind::InvalidCbor,
             format!(
                 "malformed CBOR: {} trailing bytes after the request at byte {}",
-                rest.len(),
-                bytes.len() - rest.len()
+                bytes.len() - de.decoder().position(),
+                de.decoder().position()
             ),
         )),
-        Err(ciborium::de::Error::Semantic(..)) => decode_cbor_tracked(bytes),
-        Err(ciborium::de::Error::Syntax(at)) => Err(Problem::new(
-            Kind::InvalidCbor,
-            format!("malformed CBOR at byte {at}"),
-        )),
-        Err(ciborium::de::Error::Io(e)) => Err(Problem::new(
-            Kind::InvalidCbor,
-            format!("malformed CBOR: the body ends early ({e})"),
-        )),
-        Err(ciborium::de::Error::RecursionLimitExceeded) => Err(Problem::new(
-            Kind::InvalidCbor,
-            "malformed CBOR: nested too deeply",
-        )),
+        Err(_) => decode_cbor_tracked(bytes),
     }
 }
 
@@ -123,34 +112,15 @@ pub fn decode_stored<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, 
     }
 }
 
-/// What the tracked CBOR pass leaves: the path of the first error.
-struct Tracked<T>(Result<T, Problem>);
-
-impl<'de, T: serde::Deserialize<'de>> serde::Deserialize<'de> for Tracked<T> {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        Ok(Tracked(serde_path_to_error::deserialize(d).map_err(|e| {
-            path_problem(
-                Kind::InvalidCbor,
-                e.path(),
-                semantic_msg(e.inner().to_string()),
-            )
-        })))
-    }
-}
-
-/// ciborium displays its errors as `Semantic(None, "invalid type: ...")`:
-/// the message alone.
-fn semantic_msg(s: String) -> String {
-    match (s.strip_prefix("Semantic("), s.find('"'), s.rfind('"')) {
-        (Some(_), Some(a), Some(b)) if a < b => s[a + 1..b].replace("\\\"", "\""),
-        _ => s,
-    }
-}
-
 fn decode_cbor_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
-    match ciborium::from_reader::<Tracked<T>, _>(bytes) {
-        Ok(Tracked(r)) => r,
-        Err(e) => Err(Problem::new(Kind::InvalidCbor, format!("{e:?}"))),
+    let mut de = minicbor_serde::Deserializer::new(bytes);
+    match serde_path_to_error::deserialize::<_, T>(&mut de) {
+        Ok(v) => Ok(v),
+        Err(e) => Err(path_problem(
+            Kind::InvalidCbor,
+            e.path(),
+            format!("malformed CBOR or a wrong type: {}", e.inner()),
+        )),
     }
 }
 
