@@ -85,6 +85,20 @@ async fn cbor_gives_the_json_answer_and_its_failures_are_problems() {
         assert!((a[k] - b[k]).abs() <= 1e-9, "centre {a:?} vs {b:?}");
     }
 
+    // the stored CBOR body is read back for the result's plot
+    let id = from_cbor["result_id"]
+        .as_str()
+        .expect("a result id")
+        .to_string();
+    let r = app
+        .client
+        .get(app.url(&format!("/v1/results/{id}/plot.svg")))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.text().await.unwrap().contains("<svg"));
+
     // gzip'd CBOR, as gzip'd JSON
     let mut gz = Vec::new();
     {
