@@ -1,9 +1,10 @@
--- wrk script: POST the file named by BODY_FILE as application/json.
+-- wrk script: POST the file named by BODY_FILE as CONTENT_TYPE
+-- (default application/json; bench/run sets application/cbor for the CBOR body).
 local f = assert(io.open(os.getenv("BODY_FILE"), "rb"))
 wrk.method = "POST"
 wrk.body = f:read("*a")
 f:close()
-wrk.headers["Content-Type"] = "application/json"
+wrk.headers["Content-Type"] = os.getenv("CONTENT_TYPE") or "application/json"
 
 -- one summary line the runner parses: latency percentiles (µs) and counts
 done = function(summary, latency, requests)

@@ -107,6 +107,14 @@ def main():
     row("  api::decode_json (plain first, tracked only on error)", f"{floor['decode_us']/1000:.2f} ms")
     row("POST /v1/locate (fit), 1 keep-alive client, median", f"{post_us/1000:.2f} ms")
     row("  ratio to the floor", f"{post_us/floor['floor_us']:.2f} x", "<= 1.3 x", post_us <= 1.3 * floor["floor_us"])
+    if os.path.exists(o("wrk1_cbor.json")):
+        cbor_us = jload(o("wrk1_cbor.json"))["p50_us"]
+        row("ciborium floor: the same request as CBOR into LocateRequest, median", f"{floor['cbor_floor_us']/1000:.2f} ms ({floor['cbor_bytes']/2**20:.2f} MB body)")
+        row("  api::decode_cbor, minicbor-serde (the service, application/cbor)", f"{floor['cbor_decode_us']/1000:.2f} ms")
+        row("POST /v1/locate (fit) as CBOR, 1 client, median", f"{cbor_us/1000:.2f} ms")
+        row("  ratio to the JSON floor", f"{cbor_us/floor['floor_us']:.2f} x")
+        row("  ratio to POST /v1/locate as JSON", f"{cbor_us/post_us:.2f} x")
+        row("  speed-up over the peer", f"{peer_ms*1000/cbor_us:.1f} x")
     row("peer paper_scipy.py, end to end (parse + locate), median", f"{peer_ms:.1f} ms")
     row("  speed-up of POST /v1/locate over it", f"{peer_ms*1000/post_us:.1f} x", ">= 10 x", peer_ms * 1000 >= 10 * post_us)
     row("engine alone, method fit, median", f"{fit_us/1000:.3f} ms", "<= 1 ms", fit_us <= 1000)

@@ -8,7 +8,10 @@
 //! ciborium writes (floats shrunk to half or single where exact, ~0.53 MB);
 //! `decode_cbor` the service's decode (minicbor-serde) of that body and
 //! `decode_cbor_all_f64` of the body minicbor-serde writes (every float a
-//! double, ~1.04 MB). ciborium was measured slower than serde_json, so the
+//! double, ~1.04 MB). Measured on the quiet machine (`cargo bench --bench
+//! engine -- "floor_|decode_cbor|decode_json$"`): floor_serde_parse 2.54 ms,
+//! floor_cbor_parse 7.87 ms (ciborium: slower than JSON), decode_cbor
+//! 1.55 ms, decode_cbor_all_f64 1.16 ms, decode_json 2.59 ms; so the
 //! service decodes CBOR with minicbor-serde.
 
 use criterion::{criterion_group, criterion_main, Criterion};
