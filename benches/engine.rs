@@ -1,7 +1,18 @@
 //! Engine benchmarks on the paper capture (145 rotations × ~360 samples,
 //! ~1.1 MB of JSON): both methods alone, the serde floor, the service's
-//! decode (plain serde_json first) against the path-tracking one, and
+//! decode (plain serde_json first) against the path-tracking one, the same
+//! request as CBOR (ciborium into LocateRequest: the CBOR floor), and
 //! parse + locate. `bench/run` measures the same through the HTTP server.
+//!
+//! `floor_cbor_parse` is ciborium 0.2.2 into LocateRequest, on the body
+//! ciborium writes (floats shrunk to half or single where exact, ~0.53 MB);
+//! `decode_cbor` the service's decode (minicbor-serde) of that body and
+//! `decode_cbor_all_f64` of the body minicbor-serde writes (every float a
+//! double, ~1.04 MB). Measured on the quiet machine (`cargo bench --bench
+//! engine -- "floor_|decode_cbor|decode_json$"`): floor_serde_parse 2.54 ms,
+//! floor_cbor_parse 7.87 ms (ciborium: slower than JSON), decode_cbor
+//! 1.55 ms, decode_cbor_all_f64 1.16 ms, decode_json 2.59 ms; so the
+//! service decodes CBOR with minicbor-serde.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use portloc::api::{self, dto::LocateRequest};
@@ -32,6 +43,18 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("floor_serde_parse", |b| {
         b.iter(|| serde_json::from_slice::<LocateRequest>(black_box(&body)).unwrap())
+    });
+    let mut cbor = Vec::new();
+    ciborium::into_writer(&req, &mut cbor).unwrap();
+    g.bench_function("floor_cbor_parse", |b| {
+        b.iter(|| ciborium::from_reader::<LocateRequest, _>(black_box(&cbor[..])).unwrap())
+    });
+    g.bench_function("decode_cbor", |b| {
+        b.iter(|| api::decode_cbor::<LocateRequest>(black_box(&cbor)).unwrap())
+    });
+    let cbor_f64 = minicbor_serde::to_vec(&req).unwrap();
+    g.bench_function("decode_cbor_all_f64", |b| {
+        b.iter(|| api::decode_cbor::<LocateRequest>(black_box(&cbor_f64)).unwrap())
     });
     g.bench_function("decode_json", |b| {
         b.iter(|| api::decode_json::<LocateRequest>(black_box(&body)).unwrap())
