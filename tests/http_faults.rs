@@ -58,26 +58,6 @@ fn retry_after(r: &reqwest::Response) -> u64 {
         .unwrap()
 }
 
-async fn poll_job(app: &TestApp, id: &str) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let v: Value = app
-            .client
-            .get(app.url(&format!("/v1/jobs/{id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if ["succeeded", "failed", "cancelled"].contains(&v["status"].as_str().unwrap_or("")) {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "job {id} did not finish: {v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
 async fn list(app: &TestApp, path: &str) -> Vec<Value> {
     let r = app.client.get(app.url(path)).send().await.unwrap();
     assert_eq!(r.status(), 200, "{path}");
@@ -116,14 +96,7 @@ async fn down_then_back(fault: Fault) {
 
     // an inline locate still answers, promptly, with no result_id: nothing was recorded
     let t = Instant::now();
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert!(v["center_mm"]["x"].is_f64(), "{v}");
@@ -228,19 +201,12 @@ async fn down_then_back(fault: Fault) {
         .as_str()
         .unwrap()
         .to_string();
-    let job = poll_job(&app, &id).await;
+    let job = app.poll_job(&id).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["attempts"], 1, "{job}");
     assert_eq!(list(&app, "/v1/jobs").await.len(), 1);
     // and locates are recorded again
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert!(v["result_id"].is_string(), "{v}");
@@ -294,7 +260,7 @@ async fn a_job_survives_storage_going_away_under_it() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     storage.set(Fault::None);
-    let job = poll_job(&app, &id).await;
+    let job = app.poll_job(&id).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["positions"].as_array().unwrap().len(), 2, "{job}");
     assert_eq!(list(&app, "/v1/jobs").await.len(), 1);
@@ -335,7 +301,7 @@ async fn an_answer_lost_after_the_commit_is_replayed_by_its_key() {
     let jobs = list(&app, "/v1/jobs").await;
     assert_eq!(jobs.len(), 1, "{jobs:?}");
     assert_eq!(jobs[0]["id"], id.as_str());
-    assert_eq!(poll_job(&app, &id).await["status"], "succeeded");
+    assert_eq!(app.poll_job(&id).await["status"], "succeeded");
 }
 
 /// A multi-statement write failing half-way (the job row is in, the insert
@@ -424,7 +390,7 @@ async fn a_write_failing_half_way_leaves_nothing() {
         .as_str()
         .unwrap()
         .to_string();
-    let job = poll_job(&app, &id).await;
+    let job = app.poll_job(&id).await;
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(count("SELECT COUNT(*) FROM jobs").await, 1);
     assert_eq!(count("SELECT COUNT(*) FROM job_captures").await, 1);
@@ -539,14 +505,7 @@ async fn postgres_unreachable_at_runtime_then_back() {
     assert_eq!(v["storage"]["backend"], "postgres");
     assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
     let t = Instant::now();
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert!(v["center_mm"]["x"].is_f64());
@@ -598,7 +557,7 @@ async fn postgres_unreachable_at_runtime_then_back() {
         .as_str()
         .unwrap()
         .to_string();
-    assert_eq!(poll_job(&app, &id).await["status"], "succeeded");
+    assert_eq!(app.poll_job(&id).await["status"], "succeeded");
     drop(app);
     proxy.cut().await;
     sqlx::query(sqlx::AssertSqlSafe(format!("DROP SCHEMA {schema} CASCADE")))

@@ -4,29 +4,6 @@
 mod common;
 use common::*;
 use serde_json::{json, Value};
-use std::time::{Duration, Instant};
-
-async fn poll_job(app: &TestApp, id: &str) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let v: Value = app
-            .client
-            .get(app.url(&format!("/v1/jobs/{id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let s = v["status"].as_str().unwrap_or("").to_string();
-        if ["succeeded", "failed", "cancelled"].contains(&s.as_str()) {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "job {id} did not finish: {v}");
-        tokio::task::yield_now().await;
-        tokio::time::sleep(Duration::from_millis(50)).await; // poll interval, not a wait for a result
-    }
-}
 
 fn scan_of(name: &str) -> Value {
     let v: Value = serde_json::from_slice(&fixture(name)).unwrap();
@@ -106,7 +83,7 @@ async fn three_positions_as_one_job_with_the_papers_figures() {
         .as_str()
         .unwrap()
         .to_string();
-    let v = poll_job(&app, &id).await;
+    let v = app.poll_job(&id).await;
     assert_eq!(v["status"], "succeeded", "{v}");
     let pos = v["positions"].as_array().unwrap();
     assert_eq!(pos.len(), 3);
@@ -194,7 +171,7 @@ async fn not_found_is_a_position_result_and_bad_jobs_are_refused() {
         r.json::<Value>().await.unwrap()["type"],
         "/problems/idempotency-mismatch"
     );
-    let v = poll_job(&app, &id).await;
+    let v = app.poll_job(&id).await;
     assert_eq!(v["status"], "succeeded", "{v}");
     assert_eq!(v["positions"][0]["status"], "not_found", "{v}");
     assert!(v["positions"][0]["error"]["type"]
@@ -341,13 +318,8 @@ async fn capture_agents_append_layer_by_layer() {
     );
     let ros = std::fs::read(fixtures_dir().join("formats/rosbridge_laserscan.json")).unwrap();
     let r = app
-        .client
-        .post(app.url(&format!("/v1/captures/{id}/layers?z_mm=148")))
-        .header("content-type", "application/json")
-        .body(ros)
-        .send()
-        .await
-        .unwrap();
+        .post_json(&format!("/v1/captures/{id}/layers?z_mm=148"), ros)
+        .await;
     assert_eq!(r.status(), 200);
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["layers"], 5, "{v}");

@@ -67,14 +67,7 @@ async fn a_saturated_service_sheds_load_with_retry_after() {
     // poll until the slow upload holds the only slot
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     loop {
-        let r = app
-            .client
-            .post(app.url("/v1/locate"))
-            .header("content-type", "application/json")
-            .body(fixture("paper-front-s0"))
-            .send()
-            .await
-            .unwrap();
+        let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
         if r.status() == 503 {
             assert_eq!(r.headers().get("retry-after").unwrap(), "1");
             assert_eq!(
@@ -236,14 +229,7 @@ async fn locate_answers_when_the_database_file_is_gone() {
     let _ = std::fs::remove_file(app._dir.path().join("portloc.sqlite3-wal"));
     let _ = std::fs::remove_file(app._dir.path().join("portloc.sqlite3-shm"));
     std::fs::create_dir(&db).unwrap(); // a directory where the file was: every reopen fails
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200, "locate still answers");
     let _ = r.json::<Value>().await.unwrap();
 }

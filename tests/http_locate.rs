@@ -6,14 +6,7 @@ use common::*;
 use serde_json::{json, Value};
 
 async fn post(app: &TestApp, body: Vec<u8>) -> (u16, Value, reqwest::header::HeaderMap) {
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", body).await;
     let status = r.status().as_u16();
     let headers = r.headers().clone();
     let v: Value = r.json().await.unwrap_or(Value::Null);

@@ -112,23 +112,9 @@ async fn no_route_but_the_open_ones_answers_without_a_key() {
 #[tokio::test]
 async fn metrics_count_requests_and_locate_outcomes() {
     let app = spawn_app().await;
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200);
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("no-port"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("no-port")).await;
     assert_eq!(r.status(), 422);
     let text = app
         .client

@@ -8,14 +8,7 @@ use std::time::{Duration, Instant};
 #[tokio::test]
 async fn locates_are_recorded_listed_and_plotted() {
     let app = spawn_app().await;
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("paper-front-s0"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("paper-front-s0")).await;
     assert_eq!(r.status(), 200);
     let located: Value = r.json().await.unwrap();
     let id = located["result_id"]
@@ -63,14 +56,7 @@ async fn locates_are_recorded_listed_and_plotted() {
         .count();
     assert_eq!(edges, located["edge_points"].as_array().unwrap().len());
     // a not-found locate is kept too
-    let r = app
-        .client
-        .post(app.url("/v1/locate"))
-        .header("content-type", "application/json")
-        .body(fixture("no-port"))
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_json("/v1/locate", fixture("no-port")).await;
     assert_eq!(r.status(), 422);
     let list: Value = app
         .client

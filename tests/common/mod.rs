@@ -17,6 +17,44 @@ impl TestApp {
     pub fn url(&self, path: &str) -> String {
         format!("{}{}", self.base, path)
     }
+
+    /// POSTs `body` as `application/json` to `path`.
+    pub async fn post_json(&self, path: &str, body: impl Into<reqwest::Body>) -> reqwest::Response {
+        self.client
+            .post(self.url(path))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    /// Polls `GET /v1/jobs/{id}` until the job has finished (succeeded,
+    /// failed or cancelled), with a deadline of 120 s; returns the job.
+    pub async fn poll_job(&self, id: &str) -> serde_json::Value {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        loop {
+            let v: serde_json::Value = self
+                .client
+                .get(self.url(&format!("/v1/jobs/{id}")))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            let s = v["status"].as_str().unwrap_or("");
+            if ["succeeded", "failed", "cancelled"].contains(&s) {
+                return v;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "job {id} did not finish: {v}"
+            );
+            // the poll interval, not a wait for a result
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+    }
 }
 
 impl Drop for TestApp {
