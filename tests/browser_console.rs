@@ -506,13 +506,7 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
         "tolerance_mm": 1.0,
         "truth_mm": truth["center_mm"],
     });
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&job, None).await;
     assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
     let job_id = r.json::<Value>().await.unwrap()["id"]
         .as_str()

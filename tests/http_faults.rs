@@ -116,14 +116,7 @@ async fn down_then_back(fault: Fault) {
 
     // job submissions: 503 with Retry-After, inline or from a capture, with a key
     let inline_job = job_body(vec![json!({"label": "front", "scan": scan})]);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-down")
-        .json(&inline_job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&inline_job, Some("k-down")).await;
     assert!(retry_after(&r) >= 1);
     is_problem(r, 503, "storage-unavailable").await;
     let r = app
@@ -188,14 +181,7 @@ async fn down_then_back(fault: Fault) {
     assert!(list(&app, "/v1/jobs").await.is_empty());
     assert!(list(&app, "/v1/results").await.is_empty());
     // the key tried while down was never taken: it makes a new job now
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-down")
-        .json(&inline_job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&inline_job, Some("k-down")).await;
     assert_eq!(r.status(), 202);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
@@ -274,25 +260,11 @@ async fn an_answer_lost_after_the_commit_is_replayed_by_its_key() {
     let (_, scan) = request_parts("paper-front-s0");
     let body = job_body(vec![json!({"label": "front", "scan": scan})]);
     storage.set_only(Fault::AnswerLost, &["enqueue"]);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-lost")
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&body, Some("k-lost")).await;
     assert!(retry_after(&r) >= 1);
     is_problem(r, 503, "storage-unavailable").await;
     storage.set(Fault::None);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-lost")
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&body, Some("k-lost")).await;
     assert_eq!(r.status(), 200, "a replay of the committed job");
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
@@ -344,14 +316,7 @@ async fn a_write_failing_half_way_leaves_nothing() {
         json!({"label": "a", "capture_id": cap}),
         json!({"label": "b", "scan": scan}),
     ]);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-half")
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&body, Some("k-half")).await;
     assert!(retry_after(&r) >= 1);
     is_problem(r, 503, "storage-unavailable").await;
     let count = |sql: &'static str| {
@@ -377,14 +342,7 @@ async fn a_write_failing_half_way_leaves_nothing() {
         .await
         .unwrap();
     // the retry with the same key makes exactly one job, which runs
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-half")
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&body, Some("k-half")).await;
     assert_eq!(r.status(), 202);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()

@@ -71,13 +71,7 @@ async fn three_positions_as_one_job_with_the_papers_figures() {
         "tolerance_mm": 1.0,
         "truth_mm": truth
     });
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&job, None).await;
     assert_eq!(r.status(), 202);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
@@ -131,41 +125,20 @@ async fn not_found_is_a_position_result_and_bad_jobs_are_refused() {
     let app = spawn_app_with(|c| c.callback_allow_hosts = vec!["127.0.0.1".into()]).await;
     let job = json!({"positions": [{"label": "flat", "scan": scan_of("no-port")}, {"label": "front", "scan": scan_of("paper-front-s0")}],
                      "port": {"window_deg": [152, 208]}, "reference": {"window_deg": [170, 190]}});
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-1")
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&job, Some("k-1")).await;
     assert_eq!(r.status(), 202);
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
         .unwrap()
         .to_string();
     // replay: same key, same body
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-1")
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&job, Some("k-1")).await;
     assert_eq!(r.status(), 200);
     assert_eq!(r.json::<Value>().await.unwrap()["id"], id);
     // same key, another body
     let mut other = job.clone();
     other["tolerance_mm"] = json!(2.0);
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .header("idempotency-key", "k-1")
-        .json(&other)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&other, Some("k-1")).await;
     assert_eq!(r.status(), 422);
     assert_eq!(
         r.json::<Value>().await.unwrap()["type"],
@@ -205,13 +178,7 @@ async fn not_found_is_a_position_result_and_bad_jobs_are_refused() {
         ),
     ];
     for (body, status, ptr) in bad {
-        let r = app
-            .client
-            .post(app.url("/v1/jobs"))
-            .json(&body)
-            .send()
-            .await
-            .unwrap();
+        let r = app.post_job(&body, None).await;
         assert_eq!(r.status().as_u16(), status, "{ptr}");
         let v: Value = r.json().await.unwrap();
         assert_eq!(v["pointer"], ptr, "{v}");

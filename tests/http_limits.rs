@@ -167,21 +167,9 @@ async fn a_full_job_queue_answers_429() {
         .map(|i| json!({"label": format!("p{i}"), "capture_id": cap["id"]}))
         .collect();
     let job = json!({"positions": positions, "port": {"window_deg": [152, 208]}});
-    let first = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let first = app.post_job(&job, None).await;
     assert_eq!(first.status(), 202);
-    let second = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let second = app.post_job(&job, None).await;
     assert_eq!(second.status(), 429);
     assert!(second.headers().get("retry-after").is_some());
     assert_eq!(

@@ -103,13 +103,7 @@ async fn job_positions_are_results_and_the_job_is_plotted() {
     let scan = |n: &str| serde_json::from_slice::<Value>(&fixture(n)).unwrap()["scan"].clone();
     let job = json!({"positions": [{"label": "front", "scan": scan("paper-front-s3")}, {"label": "y-50", "scan": scan("paper-y-50-s3")}],
         "port": {"window_deg": [152, 208], "radius_mm": 20.0}, "reference": {"window_deg": [170, 190]}, "truth_mm": {"x": 305.0, "y": 0.0, "z": 170.0}});
-    let r = app
-        .client
-        .post(app.url("/v1/jobs"))
-        .json(&job)
-        .send()
-        .await
-        .unwrap();
+    let r = app.post_job(&job, None).await;
     let id = r.json::<Value>().await.unwrap()["id"]
         .as_str()
         .unwrap()

@@ -29,6 +29,15 @@ impl TestApp {
             .unwrap()
     }
 
+    /// POSTs a job to `/v1/jobs`, with an `Idempotency-Key` when given.
+    pub async fn post_job(&self, job: &serde_json::Value, key: Option<&str>) -> reqwest::Response {
+        let mut req = self.client.post(self.url("/v1/jobs")).json(job);
+        if let Some(k) = key {
+            req = req.header("idempotency-key", k);
+        }
+        req.send().await.unwrap()
+    }
+
     /// Polls `GET /v1/jobs/{id}` until the job has finished (succeeded,
     /// failed or cancelled), with a deadline of 120 s; returns the job.
     pub async fn poll_job(&self, id: &str) -> serde_json::Value {
