@@ -103,17 +103,6 @@ fn sample_bin(a: f64) -> usize {
     }
 }
 
-/// `wrap180`, bit for bit, without `fmod` when |a| < 360 (where `a % 360 == a`).
-#[inline]
-fn wrap180_fast(a: f64) -> f64 {
-    let r = if a.abs() < 360.0 { a } else { a % 360.0 };
-    let mut x = if r < 0.0 { r + 360.0 } else { r };
-    if x > 180.0 {
-        x -= 360.0;
-    }
-    x
-}
-
 /// Is sample `i` a return (`Rotation::range`, without the `Option`)?
 #[inline]
 fn valid(d: f64, q: Option<&[u16]>, i: usize) -> bool {
@@ -475,7 +464,7 @@ impl AngleIndex {
                 let ang = &scan.rotations[ri].angle_deg;
                 for &(p0, p1) in &ranges {
                     for (p, &a) in ang[p0..p1].iter().enumerate() {
-                        if wrap180_fast(a - center).abs() <= half {
+                        if wrap180(a - center).abs() <= half {
                             f(p0 + p, p0 + p, a);
                         }
                     }
@@ -485,7 +474,7 @@ impl AngleIndex {
                 scratch.clear();
                 for &(p0, p1) in &ranges {
                     for p in p0..p1 {
-                        if wrap180_fast(ang[p] - center).abs() <= half {
+                        if wrap180(ang[p] - center).abs() <= half {
                             scratch.push((idx[p], p as u32));
                         }
                     }
@@ -720,7 +709,7 @@ fn wall_points(sm: &mut Samples, grid: &Grid, center_deg: f64, half_deg: f64) ->
                         for i in p0..p1 {
                             let a = ang[i];
                             let d = dist[i];
-                            if wrap180_fast(a - center_deg).abs() > half_deg
+                            if wrap180(a - center_deg).abs() > half_deg
                                 || near[sample_bin(a)]
                                 || !valid(d, q, i)
                             {
@@ -909,7 +898,7 @@ fn analyse(
     for (s, &rw) in near.iter().zip(&wall_range) {
         if let Some(d) = s.range {
             if (d - rw).abs() <= band {
-                let off = wrap180_fast((s.theta - c_theta).to_degrees()).to_radians();
+                let off = wrap180((s.theta - c_theta).to_degrees()).to_radians();
                 if off < -half {
                     left_n += 1;
                 } else if off > half {

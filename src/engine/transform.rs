@@ -64,9 +64,13 @@ pub fn corrected_yaw(
     }
 }
 
-/// Wraps an angle to (-180, 180].
+/// Wraps an angle to (-180, 180]. The same as `a.rem_euclid(360.0)` then
+/// the shift, bit for bit, without `fmod` when |a| < 360 (where
+/// `a % 360 == a`): it runs per sample in the fit's window queries.
+#[inline]
 pub fn wrap180(a: f64) -> f64 {
-    let mut x = a.rem_euclid(360.0);
+    let r = if a.abs() < 360.0 { a } else { a % 360.0 };
+    let mut x = if r < 0.0 { r + 360.0 } else { r };
     if x > 180.0 {
         x -= 360.0;
     }
@@ -76,6 +80,25 @@ pub fn wrap180(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrap180_is_the_rem_euclid_form_bit_for_bit() {
+        let reference = |a: f64| {
+            let mut x = a.rem_euclid(360.0);
+            if x > 180.0 {
+                x -= 360.0;
+            }
+            x
+        };
+        let mut cases = vec![
+            0.0, -0.0, 180.0, -180.0, 359.999, -359.999, 360.0, -360.0, 720.5,
+        ];
+        cases.extend([-1e-20, 1e-20, 540.0, -540.0, 1e9 + 0.25, -1e9 - 0.25]);
+        cases.extend((0..2000).map(|k| (k as f64 - 1000.0) * 0.7071));
+        for a in cases {
+            assert_eq!(wrap180(a).to_bits(), reference(a).to_bits(), "{a}");
+        }
+    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-9
