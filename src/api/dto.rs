@@ -796,12 +796,11 @@ pub struct ResultOut {
     pub scan_stored: bool,
 }
 
-/// Overall readiness.
+/// Overall readiness: `ready` (not ready is a 503 problem whose `state` is `degraded`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ReadinessStatusDto {
     Ready,
-    Degraded,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -509,12 +509,23 @@ async fn healthz() -> &'static str {
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = tokio::time::timeout(std::time::Duration::from_secs(2), state.storage.ping()).await;
     let db_ok = matches!(db, Ok(Ok(())));
-    let storage = serde_json::json!({"backend": state.storage.backend(), "ok": db_ok});
-    let workers = serde_json::json!({"running": state.job_stats.snapshot().running});
+    use crate::api::dto::{
+        Readiness, ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto,
+    };
+    let storage = ReadinessStorageDto {
+        backend: state.storage.backend().to_string(),
+        ok: db_ok,
+    };
+    let workers = ReadinessWorkersDto {
+        running: state.job_stats.snapshot().running,
+    };
     if db_ok {
-        let body = serde_json::json!({
-            "status": "ready", "storage": storage, "workers": workers, "locate": "ok",
-        });
+        let body = Readiness {
+            status: ReadinessStatusDto::Ready,
+            storage,
+            workers,
+            locate: "ok".into(),
+        };
         return (StatusCode::OK, Json(body)).into_response();
     }
     // Not ready: a storage-unavailable problem, with the same members as extensions.
@@ -527,8 +538,14 @@ async fn readyz(State(state): State<AppState>) -> Response {
     let mut body = serde_json::to_value(&p).unwrap_or_default();
     if let Some(o) = body.as_object_mut() {
         o.insert("state".into(), "degraded".into());
-        o.insert("storage".into(), storage);
-        o.insert("workers".into(), workers);
+        o.insert(
+            "storage".into(),
+            serde_json::to_value(&storage).unwrap_or_default(),
+        );
+        o.insert(
+            "workers".into(),
+            serde_json::to_value(&workers).unwrap_or_default(),
+        );
         o.insert("locate".into(), "ok".into());
     }
     (
