@@ -1,6 +1,7 @@
 //! The pure engine: scan model, spline, edge detection, fitting, transforms,
 //! metrics and the simulator. No IO, no HTTP, no database, no async.
 
+pub mod calib;
 pub mod fit;
 pub mod geom;
 pub mod metrics;
