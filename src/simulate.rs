@@ -18,9 +18,21 @@ pub struct SceneOptions {
     pub wall_distance_mm: Option<f64>,
     #[arg(long)]
     pub yaw_error_deg: Option<f64>,
-    /// Unknown tilt of the scan plane about world x (degrees).
+    /// The scanner's true tilt (degrees): its scan plane rises by this much
+    /// toward the scanner-frame direction --tilt-dir-deg (default 0°, the
+    /// 0° mark; with the paper rig's yaw 90° that is about world x).
     #[arg(long)]
     pub tilt_deg: Option<f64>,
+    /// The direction the tilt rises toward, in the scanner frame
+    /// (degrees counter-clockwise from the 0° mark).
+    #[arg(long, allow_hyphen_values = true)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tilt_dir_deg: Option<f64>,
+    /// The scanner's true optical centre off its nominal one, in the
+    /// scanner frame: dx,dy,dz (mm).
+    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mount_offset_mm: Option<Vec<f64>>,
     /// Nothing behind the port: the beam returns nothing there.
     #[arg(long)]
     pub no_behind: bool,
@@ -93,7 +105,23 @@ pub fn scene(o: &SceneOptions) -> Result<Scene, String> {
         s.yaw_error_deg = e;
     }
     if let Some(t) = o.tilt_deg {
-        s.tilt_x_deg = t;
+        s.mount.tilt_deg = t;
+    }
+    if let Some(d) = o.tilt_dir_deg {
+        s.mount.tilt_dir_deg = d;
+    }
+    if let Some(v) = &o.mount_offset_mm {
+        match v[..] {
+            [dx, dy, dz] if v.iter().all(|x| x.is_finite() && x.abs() <= 100.0) => {
+                s.mount.offset_mm = [dx, dy, dz];
+            }
+            _ => return Err("--mount-offset-mm takes dx,dy,dz: three numbers within 100 mm".into()),
+        }
+    }
+    for (name, v) in [("--tilt-deg", s.mount.tilt_deg), ("--tilt-dir-deg", s.mount.tilt_dir_deg)] {
+        if !(v.is_finite() && v.abs() <= 360.0) {
+            return Err(format!("{name} must be a finite angle"));
+        }
     }
     if o.no_behind {
         s.behind_mm = None;

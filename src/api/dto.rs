@@ -33,11 +33,17 @@ pub struct SensorDto {
     pub yaw_deg: f64,
     #[serde(default)]
     pub angle_direction: AngleDirectionDto,
-    /// 1-sigma of the scan plane's unknown tilt (default 0.02°): enters the uncertainty.
+    /// 1-sigma of the scanner's 0° mark against `yaw_deg` (default 1°, an
+    /// uncalibrated bolted-on scanner): enters the uncertainty. A
+    /// `reference` replaces it with the yaw it measures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(deserialize_with = "opt_num")]
+    pub yaw_sigma_deg: Option<f64>,
+    /// 1-sigma of the scan plane's unknown tilt on each axis (default 0.2°): enters the uncertainty.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[serde(deserialize_with = "opt_num")]
     pub tilt_sigma_deg: Option<f64>,
-    /// 1-sigma of the slide position (default 0.05 mm): enters the uncertainty.
+    /// 1-sigma of the optical centre's position on each axis (default 1 mm): enters the uncertainty.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[serde(deserialize_with = "opt_num")]
     pub position_sigma_mm: Option<f64>,
@@ -376,6 +382,72 @@ pub struct FitDiagnosticsDto {
     pub port_angle_deg: [f64; 2],
     #[serde(skip_serializing_if = "Option::is_none")]
     pub unconstrained_radius_mm: Option<f64>,
+    /// The source with the largest share of the centre's uncertainty.
+    pub dominant_uncertainty: UncertaintySourceDto,
+    /// Each source's share: the 3D 1-sigma (mm) it alone would cause.
+    pub uncertainty_sources_mm: UncertaintySourcesDto,
+}
+
+/// Where a part of the centre's uncertainty comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum UncertaintySourceDto {
+    /// The edges, the circle fit and the wall fit.
+    Fit,
+    /// The yaw measured from the reference window.
+    Reference,
+    /// The sensor's `yaw_sigma_deg` (no reference).
+    YawPrior,
+    /// The sensor's `tilt_sigma_deg`.
+    TiltPrior,
+    /// The sensor's `position_sigma_mm`.
+    PositionPrior,
+    /// A calibration's correction covariance.
+    Calibration,
+}
+
+/// Each uncertainty source's 3D 1-sigma (mm); absent when it does not apply.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct UncertaintySourcesDto {
+    pub fit: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub yaw_prior: Option<f64>,
+    pub tilt_prior: f64,
+    pub position_prior: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<f64>,
+}
+
+impl From<engine::UncertaintySource> for UncertaintySourceDto {
+    fn from(s: engine::UncertaintySource) -> Self {
+        use engine::UncertaintySource as S;
+        match s {
+            S::Fit => UncertaintySourceDto::Fit,
+            S::Reference => UncertaintySourceDto::Reference,
+            S::YawPrior => UncertaintySourceDto::YawPrior,
+            S::TiltPrior => UncertaintySourceDto::TiltPrior,
+            S::PositionPrior => UncertaintySourceDto::PositionPrior,
+            S::Calibration => UncertaintySourceDto::Calibration,
+        }
+    }
+}
+
+impl From<&engine::UncertaintyBudget> for UncertaintySourcesDto {
+    fn from(b: &engine::UncertaintyBudget) -> Self {
+        use engine::UncertaintySource as S;
+        let sig = b.sigmas_mm();
+        let get = |k: S| sig.iter().find(|x| x.0 == k).map(|x| x.1);
+        UncertaintySourcesDto {
+            fit: get(S::Fit).unwrap_or(0.0),
+            reference: get(S::Reference),
+            yaw_prior: get(S::YawPrior),
+            tilt_prior: get(S::TiltPrior).unwrap_or(0.0),
+            position_prior: get(S::PositionPrior).unwrap_or(0.0),
+            calibration: get(S::Calibration),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -459,6 +531,9 @@ impl From<ScanDto> for engine::Scan {
             s.sensor.yaw_deg,
             s.sensor.angle_direction.into(),
         );
+        if let Some(y) = s.sensor.yaw_sigma_deg {
+            sensor.yaw_sigma_deg = y;
+        }
         if let Some(t) = s.sensor.tilt_sigma_deg {
             sensor.tilt_sigma_deg = t;
         }
@@ -490,6 +565,8 @@ impl From<&engine::Scan> for ScanDto {
                 y_mm: s.sensor.y_mm,
                 yaw_deg: s.sensor.yaw_deg,
                 angle_direction: s.sensor.direction.into(),
+                yaw_sigma_deg: (s.sensor.yaw_sigma_deg != d.yaw_sigma_deg)
+                    .then_some(s.sensor.yaw_sigma_deg),
                 tilt_sigma_deg: (s.sensor.tilt_sigma_deg != d.tilt_sigma_deg)
                     .then_some(s.sensor.tilt_sigma_deg),
                 position_sigma_mm: (s.sensor.position_sigma_mm != d.position_sigma_mm)

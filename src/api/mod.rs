@@ -254,7 +254,7 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
             rotations: scan.rotations.len(),
             samples: scan.sample_count(),
             capture_id: None,
-            fit: l.fit.map(|f| FitDiagnosticsDto {
+            fit: l.fit.zip(l.uncertainty.as_ref()).map(|(f, u)| FitDiagnosticsDto {
                 layers: f.layers,
                 rotations: f.rotations,
                 samples: f.samples,
@@ -272,6 +272,8 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
                 iterations: f.iterations,
                 port_angle_deg: [f.port_angle_deg.0, f.port_angle_deg.1],
                 unconstrained_radius_mm: f.unconstrained_radius_mm,
+                dominant_uncertainty: u.dominant().into(),
+                uncertainty_sources_mm: u.into(),
             }),
             paper: l.paper.map(|p| {
                 let sec = |s: engine::TargetSection| TargetSectionDto {

@@ -5,6 +5,7 @@ pub mod fit;
 pub mod geom;
 pub mod metrics;
 pub mod paper;
+pub mod pose;
 pub mod prob;
 pub mod scan;
 pub mod sim;
@@ -12,6 +13,7 @@ pub mod spline;
 pub mod transform;
 
 use nalgebra::Matrix3;
+pub use pose::{MountCorrection, PosePrior, PoseSigmas, UncertaintyBudget, UncertaintySource};
 pub use scan::{AngleDirection, Rotation, Scan, ScanError, ScanLimits, SensorPose};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -51,9 +53,24 @@ pub struct LocateConfig {
     pub reference: Option<Reference>,
     /// What the confidence refers to: P(|error| <= tolerance).
     pub tolerance_mm: f64,
+    /// The rig's mounting correction (a calibration), applied to every
+    /// located centre (src/engine/pose.rs has the transform).
+    pub mount: Option<MountCorrection>,
+    /// What is known about the pose's error; `None`: the sigmas the scan's
+    /// sensor declares.
+    pub pose_prior: Option<PosePrior>,
     pub limits: ScanLimits,
     pub paper: paper::PaperParams,
     pub fit: fit::FitParams,
+}
+
+impl LocateConfig {
+    /// The pose prior in force.
+    pub fn prior_for(&self, sensor: &SensorPose) -> PosePrior {
+        self.pose_prior
+            .clone()
+            .unwrap_or(PosePrior::Independent(sensor.sigmas()))
+    }
 }
 
 impl Default for LocateConfig {
@@ -64,6 +81,8 @@ impl Default for LocateConfig {
             radius_mm: None,
             reference: None,
             tolerance_mm: 5.0,
+            mount: None,
+            pose_prior: None,
             limits: ScanLimits::default(),
             paper: paper::PaperParams::default(),
             fit: fit::FitParams::default(),
@@ -131,6 +150,19 @@ pub struct FitDiagnostics {
     pub unconstrained_radius_mm: Option<f64>,
 }
 
+/// A located centre in the scanner frame S (src/engine/pose.rs), before
+/// any pose term: what a calibration estimator works from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorFrameCentre {
+    /// The planar point q = (qx, qy) in S (mm).
+    pub q_mm: [f64; 2],
+    /// The slide height of the centre (mm).
+    pub z_c_mm: f64,
+    /// The fit's own covariance of (qx, qy, z_c) in S (mm²): edges, circle
+    /// and wall, without the yaw, tilt or position of the pose.
+    pub covariance: Matrix3<f64>,
+}
+
 /// The located port.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Location {
@@ -150,6 +182,10 @@ pub struct Location {
     pub edge_points: Vec<EdgePoint>,
     pub sensor_yaw_deg: f64,
     pub yaw_correction_deg: f64,
+    /// The centre in S with its fit covariance (the fit method).
+    pub sensor_frame: Option<SensorFrameCentre>,
+    /// The world covariance split by source (the fit method).
+    pub uncertainty: Option<UncertaintyBudget>,
     pub fit: Option<FitDiagnostics>,
     pub paper: Option<PaperDiagnostics>,
 }
@@ -263,6 +299,43 @@ fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
         }
         if !(r.ideal_deg.is_finite() && (0.0..=360.0).contains(&r.ideal_deg)) {
             return bad("/reference/ideal_deg", "must be an angle in [0, 360]");
+        }
+    }
+    if let Some(m) = &cfg.mount {
+        if let Some(f) = m.invalid_field() {
+            return bad(
+                &format!("/calibration/correction/{f}"),
+                "must be a finite number within the range of a mounting error",
+            );
+        }
+    }
+    if let Some(PosePrior::Calibrated { covariance, residual }) = &cfg.pose_prior {
+        let symmetric = (covariance - covariance.transpose()).abs().max()
+            <= 1e-9 * covariance.abs().max().max(1e-300);
+        let finite = covariance.iter().all(|v| v.is_finite());
+        let psd = finite
+            && covariance
+                .symmetric_eigen()
+                .eigenvalues
+                .iter()
+                .all(|&l| l >= -1e-9 * covariance.abs().max());
+        if !(symmetric && psd) {
+            return bad(
+                "/calibration/covariance",
+                "must be a finite, symmetric, positive semi-definite 6x6 matrix",
+            );
+        }
+        for (f, v, lim) in [
+            ("yaw_sigma_deg", residual.yaw_sigma_deg, 30.0),
+            ("tilt_sigma_deg", residual.tilt_sigma_deg, 10.0),
+            ("position_sigma_mm", residual.position_sigma_mm, 100.0),
+        ] {
+            if !(v.is_finite() && (0.0..=lim).contains(&v)) {
+                return bad(
+                    &format!("/calibration/residual/{f}"),
+                    &format!("must be between 0 and {lim}"),
+                );
+            }
         }
     }
     if cfg.paper.jump_mm <= 0.0 || cfg.paper.flat_mm <= 0.0 {

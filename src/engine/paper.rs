@@ -342,6 +342,8 @@ pub fn locate(
         edge_points: vec![edge(pb, (a1, q1, u1)), edge(pt, (a2, q2, u2))],
         sensor_yaw_deg: yaw,
         yaw_correction_deg: wrap180(yaw - scan.sensor.yaw_deg),
+        sensor_frame: None,
+        uncertainty: None,
         fit: None,
         paper: Some(PaperDiagnostics {
             bottom: section(&b, (a1, q1, u1)),

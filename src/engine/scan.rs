@@ -33,16 +33,25 @@ pub struct SensorPose {
     /// World bearing of the scanner's 0° mark, counter-clockwise from +x.
     pub yaw_deg: f64,
     pub direction: AngleDirection,
-    /// 1-sigma of the unknown tilt of the scan plane (mounting), degrees.
-    /// It cannot be seen from a vertical wall, so it enters the uncertainty.
+    /// 1-sigma of the scanner's 0° mark against `yaw_deg` (mounting),
+    /// degrees. A reference window replaces it with its measured yaw.
+    pub yaw_sigma_deg: f64,
+    /// 1-sigma of the unknown tilt of the scan plane (mounting), degrees,
+    /// on each of its two axes. It cannot be seen from a vertical wall, so it
+    /// enters the uncertainty.
     pub tilt_sigma_deg: f64,
-    /// 1-sigma of the slide's position (x, y and z), millimetres.
+    /// 1-sigma of the optical centre's position (x, y and z), millimetres.
     pub position_sigma_mm: f64,
 }
 
 impl SensorPose {
-    pub const DEFAULT_TILT_SIGMA_DEG: f64 = 0.02;
-    pub const DEFAULT_POSITION_SIGMA_MM: f64 = 0.05;
+    /// The defaults are an uncalibrated, bolted-on scanner (README, "The
+    /// API in brief"): the A1's 0° mark against its housing and the bracket's
+    /// holes give about 1° of yaw, the optical centre against its drawing
+    /// about 1 mm, the scan plane about 0.2° of tilt.
+    pub const DEFAULT_YAW_SIGMA_DEG: f64 = 1.0;
+    pub const DEFAULT_TILT_SIGMA_DEG: f64 = 0.2;
+    pub const DEFAULT_POSITION_SIGMA_MM: f64 = 1.0;
 
     pub fn new(x_mm: f64, y_mm: f64, yaw_deg: f64, direction: AngleDirection) -> Self {
         SensorPose {
@@ -50,8 +59,18 @@ impl SensorPose {
             y_mm,
             yaw_deg,
             direction,
+            yaw_sigma_deg: Self::DEFAULT_YAW_SIGMA_DEG,
             tilt_sigma_deg: Self::DEFAULT_TILT_SIGMA_DEG,
             position_sigma_mm: Self::DEFAULT_POSITION_SIGMA_MM,
+        }
+    }
+
+    /// The independent pose sigmas the sensor declares.
+    pub fn sigmas(&self) -> super::pose::PoseSigmas {
+        super::pose::PoseSigmas {
+            yaw_sigma_deg: self.yaw_sigma_deg,
+            tilt_sigma_deg: self.tilt_sigma_deg,
+            position_sigma_mm: self.position_sigma_mm,
         }
     }
 }
@@ -148,6 +167,12 @@ impl Scan {
             if !v.is_finite() || v.abs() > 1e7 {
                 return Err(ScanError::at(&["sensor", name], "must be a finite number"));
             }
+        }
+        if !(s.yaw_sigma_deg.is_finite() && (0.0..=30.0).contains(&s.yaw_sigma_deg)) {
+            return Err(ScanError::at(
+                &["sensor", "yaw_sigma_deg"],
+                "must be between 0 and 30",
+            ));
         }
         if !(s.tilt_sigma_deg.is_finite() && (0.0..=10.0).contains(&s.tilt_sigma_deg)) {
             return Err(ScanError::at(

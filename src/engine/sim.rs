@@ -6,6 +6,7 @@
 //! 0.5 mm + 0.4 % of range, and a beam footprint (a cone sampled by sub-rays)
 //! that makes mixed pixels and dropouts at edges.
 
+use super::pose::MountCorrection;
 use super::scan::{AngleDirection, Rotation, Scan, SensorPose};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -64,6 +65,54 @@ impl Default for LidarModel {
     }
 }
 
+/// The true rig's mounting error, in the scanner frame S
+/// (src/engine/pose.rs): what a calibration measures.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MountError {
+    /// The optical centre's offset from its nominal place, in S (mm), as the
+    /// pose model's `d`: rotated by the nominal yaw only.
+    pub offset_mm: [f64; 3],
+    /// The scan plane rises by this angle toward the S-direction
+    /// `tilt_dir_deg` (a rotation about the horizontal axis perpendicular to
+    /// it): pitch = -tilt cos(dir), roll = tilt sin(dir) to first order.
+    pub tilt_deg: f64,
+    pub tilt_dir_deg: f64,
+}
+
+impl MountError {
+    /// The mounting correction that describes this rig (src/engine/pose.rs)
+    /// with the yaw error `yaw_error_deg`: its exact pitch and roll, from
+    /// the tilt's rotation matrix (R = Ry(pitch) Rx(roll) up to a turn about
+    /// z of order tilt², below a micrometre at these ranges).
+    pub fn correction(&self, yaw_error_deg: f64) -> MountCorrection {
+        let (sp, cp) = self.tilt_dir_deg.to_radians().sin_cos();
+        let h = [sp, -cp, 0.0];
+        let (st, ct) = self.tilt_deg.to_radians().sin_cos();
+        // Rodrigues: R[i][j] = ct d_ij + st [h]x_ij + (1 - ct) h_i h_j
+        let r = |i: usize, j: usize| {
+            let cross = match (i, j) {
+                (0, 1) => -h[2],
+                (0, 2) => h[1],
+                (1, 0) => h[2],
+                (1, 2) => -h[0],
+                (2, 0) => -h[1],
+                (2, 1) => h[0],
+                _ => 0.0,
+            };
+            ct * f64::from(u8::from(i == j)) + st * cross + (1.0 - ct) * h[i] * h[j]
+        };
+        let [dx_mm, dy_mm, dz_mm] = self.offset_mm;
+        MountCorrection {
+            dx_mm,
+            dy_mm,
+            dz_mm,
+            yaw_deg: yaw_error_deg,
+            pitch_deg: (-r(2, 0)).asin().to_degrees(),
+            roll_deg: r(2, 1).atan2(r(2, 2)).to_degrees(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
     /// The pose as the gateway reports it (nominal yaw).
@@ -73,6 +122,9 @@ pub struct Scene {
     /// Unknown tilt of the scan plane about world x and world y (degrees).
     pub tilt_x_deg: f64,
     pub tilt_y_deg: f64,
+    /// The scanner's mounting error (offset and tilt in S; its yaw error is
+    /// `yaw_error_deg`).
+    pub mount: MountError,
     /// The port wall is the plane y = wall_y_mm, facing +y, over this x range.
     pub wall_y_mm: f64,
     pub wall_x_range_mm: (f64, f64),
@@ -124,6 +176,7 @@ impl Scene {
             yaw_error_deg: 2.5,
             tilt_x_deg: 0.0,
             tilt_y_deg: 0.0,
+            mount: MountError::default(),
             wall_y_mm: 0.0,
             wall_x_range_mm: (-400.0, 1000.0),
             port: Some(PortSpec {
@@ -218,12 +271,44 @@ impl Scene {
     fn direction(&self, bearing_deg: f64, elev_deg: f64) -> [f64; 3] {
         let (sb, cb) = bearing_deg.to_radians().sin_cos();
         let (se, ce) = elev_deg.to_radians().sin_cos();
-        let v = [cb * ce, sb * ce, se];
+        let mut v = [cb * ce, sb * ce, se];
+        if self.mount.tilt_deg != 0.0 {
+            v = self.mount_tilt(v);
+        }
         // tilt about x, then about y
         let (sx, cx) = self.tilt_x_deg.to_radians().sin_cos();
         let v = [v[0], cx * v[1] - sx * v[2], sx * v[1] + cx * v[2]];
         let (sy, cy) = self.tilt_y_deg.to_radians().sin_cos();
         [cy * v[0] + sy * v[2], v[1], -sy * v[0] + cy * v[2]]
+    }
+
+    /// The mount's tilt applied to a world direction: Rodrigues' rotation by
+    /// `tilt_deg` about the world image of S's axis `(sin φ, -cos φ, 0)`,
+    /// φ = `tilt_dir_deg` (a beam toward φ rises).
+    fn mount_tilt(&self, v: [f64; 3]) -> [f64; 3] {
+        let true_yaw = self.sensor.yaw_deg + self.yaw_error_deg;
+        let (sp, cp) = (true_yaw + self.mount.tilt_dir_deg).to_radians().sin_cos();
+        let h = [sp, -cp, 0.0];
+        let (st, ct) = self.mount.tilt_deg.to_radians().sin_cos();
+        let hxv = [
+            h[1] * v[2] - h[2] * v[1],
+            h[2] * v[0] - h[0] * v[2],
+            h[0] * v[1] - h[1] * v[0],
+        ];
+        let hv = h[0] * v[0] + h[1] * v[1] + h[2] * v[2];
+        [0, 1, 2].map(|i| v[i] * ct + hxv[i] * st + h[i] * hv * (1.0 - ct))
+    }
+
+    /// The true optical centre at slide height z: the nominal one plus the
+    /// mount's offset, turned by the nominal yaw.
+    fn origin(&self, z: f64) -> [f64; 3] {
+        let [dx, dy, dz] = self.mount.offset_mm;
+        let (s, c) = self.sensor.yaw_deg.to_radians().sin_cos();
+        [
+            self.sensor.x_mm + c * dx - s * dy,
+            self.sensor.y_mm + s * dx + c * dy,
+            z + dz,
+        ]
     }
 
     /// One sample: the beam's footprint is a cone sampled by sub-rays.
@@ -306,7 +391,7 @@ impl Scene {
         let jitter = Normal::new(0.0, m.angle_jitter_deg.max(1e-9)).unwrap();
         let mut rotations = Vec::new();
         for z in self.layer_heights() {
-            let o = [self.sensor.x_mm, self.sensor.y_mm, z];
+            let o = self.origin(z);
             for _ in 0..self.rotations_per_layer {
                 let n = (m.samples_per_rotation as i64 + rng.gen_range(-4..=4)).max(8) as usize;
                 let step = 360.0 / n as f64;

@@ -8,7 +8,7 @@
 //! | Format | Parser | Angles it returns |
 //! |---|---|---|
 //! | CSV capture (`z_mm,angle_deg,distance_mm[,quality][,rotation]`) | [`parse_csv`] | as written, in the `direction` the caller declares |
-//! | RPLIDAR SDK `ultra_simple` console output | [`parse_ultra_simple`] | as written: clockwise ([`AngleDirection::Cw`](crate::engine::AngleDirection::Cw)) |
+//! | RPLIDAR SDK `ultra_simple` console output (one rotation per turn, split where θ wraps, not at the `S` line: see [`ultra_simple`]) | [`parse_ultra_simple`] | as written: clockwise ([`AngleDirection::Cw`](crate::engine::AngleDirection::Cw)) |
 //! | ROS `sensor_msgs/LaserScan` as rosbridge JSON | [`parse_rosbridge`] | converted from ROS (counter-clockwise radians) to degrees in the requested `direction` |
 //!
 //! All of them keep the capture conventions of

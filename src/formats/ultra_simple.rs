@@ -13,9 +13,16 @@
 //! ```
 //!
 //! A sample line is one whose first word is `theta:` (or `S` and then
-//! `theta:`). The `S` is the sync flag: the scanner passed its 0° mark, so the
-//! line starts a new rotation. Every other line (the banner, the serial
-//! number, health status, blank lines) is skipped. Angles are RPLIDAR's own:
+//! `theta:`). Every other line (the banner, the serial number, health
+//! status, blank lines) is skipped.
+//!
+//! **Rotations are split where θ wraps, not at the `S` line.** The `S` is
+//! the scanner's sync flag (it passed its 0° mark), but `ultra_simple` sorts
+//! each grabbed batch by angle (`ascendScanData()`) before printing, so the
+//! flagged sample is printed at its sorted angle (θ ≈ 354° in a real A1
+//! capture, 13–14 lines before the batch ends), not first. A batch, one
+//! turn, ends where θ falls back by more than half a turn; the `S` flag is
+//! read and checked, and otherwise ignored. Angles are RPLIDAR's own:
 //! clockwise degrees; `Dist` is in millimetres, `0` for no return; `Q` is the
 //! quality.
 
@@ -24,12 +31,11 @@ use crate::engine::Rotation;
 
 /// Parses `ultra_simple` output into rotations at height `z_mm`.
 ///
-/// Each `S` sample line starts a new rotation; samples before the first `S`
-/// line (the capture started mid-turn) form a partial first rotation. Angles
-/// are returned as printed, so they are clockwise
-/// ([`AngleDirection::Cw`](crate::engine::AngleDirection::Cw)); a turn that
-/// ends at `theta: 359.98` or `theta: 360.00` and wraps to `0.xx` on the next
-/// `S` line needs no treatment. Every rotation carries the `Q` values as its
+/// A sample whose θ is more than 180° below the previous one's starts a new
+/// rotation (the wrap from `359.xx` or `360.00` to `0.xx`); the first sample
+/// starts the first one, so a capture that began mid-turn gives a partial
+/// first rotation. Angles are returned as printed, so they are clockwise
+/// ([`AngleDirection::Cw`](crate::engine::AngleDirection::Cw)). Every rotation carries the `Q` values as its
 /// quality. Non-sample lines are skipped, so output with no samples gives no
 /// rotations. CRLF line ends and a UTF-8 byte-order mark are accepted.
 ///
@@ -43,12 +49,15 @@ use crate::engine::Rotation;
 /// of a line is such an error too; trim the last line.
 pub fn parse_ultra_simple(text: &str, z_mm: f64) -> Result<Vec<Rotation>, FormatError> {
     let mut rotations: Vec<Rotation> = Vec::new();
+    let mut prev_theta = f64::NEG_INFINITY;
     for (i, line) in strip_bom(text).lines().enumerate() {
         let line_no = i + 1;
         let Some(sample) = parse_line(line_no, line)? else {
             continue;
         };
-        if sample.sync || rotations.is_empty() {
+        let wraps = sample.theta_deg < prev_theta - 180.0;
+        prev_theta = sample.theta_deg;
+        if wraps || rotations.is_empty() {
             rotations.push(Rotation {
                 z_mm,
                 angle_deg: Vec::new(),
@@ -64,9 +73,9 @@ pub fn parse_ultra_simple(text: &str, z_mm: f64) -> Result<Vec<Rotation>, Format
     Ok(rotations)
 }
 
-/// One sample line.
+/// One sample line (its `S` flag is accepted and not kept: see the module
+/// docs).
 struct Sample {
-    sync: bool,
     theta_deg: f64,
     dist_mm: f64,
     quality: u16,
@@ -75,7 +84,7 @@ struct Sample {
 /// The sample on `line`, `None` if it is not a sample line.
 fn parse_line(line_no: usize, line: &str) -> Result<Option<Sample>, FormatError> {
     let mut words = line.split_whitespace().peekable();
-    let sync = words.next_if_eq(&"S").is_some();
+    words.next_if_eq(&"S");
     if !words.peek().is_some_and(|w| w.starts_with("theta:")) {
         return Ok(None);
     }
@@ -92,7 +101,6 @@ fn parse_line(line_no: usize, line: &str) -> Result<Option<Sample>, FormatError>
         ));
     }
     Ok(Some(Sample {
-        sync,
         theta_deg,
         dist_mm,
         quality,
@@ -129,7 +137,7 @@ mod tests {
     }
 
     #[test]
-    fn fixture_splits_on_sync_lines() {
+    fn fixture_splits_where_theta_wraps() {
         let r = parse_ultra_simple(SAMPLE, 250.0).unwrap();
         assert_eq!(r.len(), 2);
         assert!(r.iter().all(|r| r.z_mm == 250.0));
@@ -166,6 +174,19 @@ mod tests {
         assert_eq!(r[0].quality, Some(vec![40, 41]));
         assert_eq!(r[1].angle_deg, vec![0.31, 1.33]);
         assert_eq!(r[1].quality, Some(vec![42, 43]));
+    }
+
+    /// Real output: the batch is sorted, so the `S` sample sits near 354°,
+    /// a dozen lines before the wrap. The turn ends at the wrap.
+    #[test]
+    fn a_sync_line_inside_a_sorted_batch_does_not_split_it() {
+        let text = "   theta: 352.10 Dist: 00600.00 Q: 47 \nS  theta: 353.80 Dist: 00601.00 Q: 47 \n   theta: 359.70 Dist: 00602.00 Q: 47 \n   theta: 0.20 Dist: 00603.00 Q: 47 \n   theta: 1.10 Dist: 00604.00 Q: 47 \nS  theta: 353.90 Dist: 00605.00 Q: 47 \n   theta: 0.40 Dist: 00606.00 Q: 47 \n";
+        let r = parse_ultra_simple(text, 0.0).unwrap();
+        let turns: Vec<&[f64]> = r.iter().map(|r| &r.angle_deg[..]).collect();
+        assert_eq!(
+            turns,
+            vec![&[352.1, 353.8, 359.7][..], &[0.2, 1.1, 353.9], &[0.4]]
+        );
     }
 
     #[test]

@@ -1,0 +1,225 @@
+//! Stage 4, edges: each layer's rotations are pooled and projected onto the
+//! wall; an edge is placed at the split that best separates wall samples
+//! from hole samples, so its precision is the pooled sample spacing, not
+//! the beam step.
+
+use super::super::geom::{median, FitPoint};
+use super::super::NotFound;
+use super::candidates::Component;
+use super::grid::Near;
+use super::wall::Wall;
+use super::FitParams;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Class {
+    Wall,
+    Hole,
+    Ambiguous,
+    Ignore,
+}
+
+struct RowEdges {
+    z: f64,
+    left: Option<(f64, f64)>,
+    right: Option<(f64, f64)>,
+}
+
+/// Best split between a "wall" side and a "hole" side of a sorted sequence.
+/// `wall_first`: wall samples are expected before the split. Returns the
+/// edge position and its sigma (gap / sqrt 12).
+pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64, f64)> {
+    let pts: Vec<(f64, bool)> = seq
+        .iter()
+        .filter_map(|&(s, c)| match c {
+            Class::Wall => Some((s, true)),
+            Class::Hole => Some((s, false)),
+            _ => None,
+        })
+        .collect();
+    if pts.len() < 2 {
+        return None;
+    }
+    // cost(k) = misclassified if the split is before pts[k]
+    let n = pts.len();
+    let before_wrong = |p: &(f64, bool)| if wall_first { !p.1 } else { p.1 };
+    let total_after_wrong: usize = pts.iter().filter(|p| !before_wrong(p)).count();
+    let mut best = usize::MAX;
+    let mut best_ks: Vec<usize> = Vec::new();
+    let (mut wrong_before, mut wrong_after) = (0usize, total_after_wrong);
+    for k in 0..=n {
+        let cost = wrong_before + wrong_after;
+        if cost < best {
+            best = cost;
+            best_ks.clear();
+        }
+        if cost == best {
+            best_ks.push(k);
+        }
+        if k < n {
+            if before_wrong(&pts[k]) {
+                wrong_before += 1;
+            } else {
+                wrong_after -= 1;
+            }
+        }
+    }
+    // ties: the middle of the tied range of split positions
+    let k = best_ks[best_ks.len() / 2];
+    if k == 0 || k == n {
+        return None;
+    }
+    let (a, b) = (pts[k - 1].0, pts[k].0);
+    Some(((a + b) / 2.0, (b - a).abs() / 12f64.sqrt()))
+}
+
+/// The wall a candidate's edges are placed on, and how its samples are told
+/// apart: within `band` of the wall is wall, beyond `jump` is hole.
+pub(super) struct Frame<'a> {
+    pub(super) wall: &'a Wall,
+    /// the candidate's centre (sensor angle, rad) and half-span (rad)
+    pub(super) c_theta: f64,
+    pub(super) half: f64,
+    pub(super) band: f64,
+    pub(super) jump: f64,
+}
+
+/// The edge points of a candidate: per layer (the candidate's rows and one
+/// either side) the left and right edge along the wall, as fit points in
+/// (wall coordinate, height); and how many layers gave any.
+pub(super) fn edge_points(
+    near: &[Near],
+    wall_range: &[f64],
+    rows: &[(f64, Vec<usize>)],
+    comp: &Component,
+    f: &Frame,
+    p: &FitParams,
+) -> Result<(Vec<FitPoint>, usize), NotFound> {
+    let (wall, band, jump) = (f.wall, f.band, f.jump);
+    let lo = comp.row_lo.saturating_sub(1);
+    let hi = (comp.row_hi + 1).min(rows.len() - 1);
+    let s_center = wall.s_of(f.c_theta);
+    let s_half = wall.dist * (f.half + 1f64.to_radians()).tan();
+    let mut by_row: Vec<Vec<(f64, Class, bool)>> = vec![Vec::new(); hi - lo + 1];
+    for (smp, &rw) in near
+        .iter()
+        .zip(wall_range)
+        .filter(|(s, _)| s.row >= lo && s.row <= hi)
+    {
+        let s = wall.s_of(smp.theta);
+        let (class, is_drop) = match smp.range {
+            None => (Class::Ambiguous, true),
+            Some(d) => {
+                let e = d - rw;
+                if e.abs() <= band {
+                    (Class::Wall, false)
+                } else if e > jump {
+                    (Class::Hole, false)
+                } else if e > band {
+                    (Class::Ambiguous, false)
+                } else {
+                    (Class::Ignore, false)
+                }
+            }
+        };
+        by_row[smp.row - lo].push((s, class, is_drop));
+    }
+    let mut edges: Vec<RowEdges> = Vec::new();
+    for (k, v) in by_row.iter_mut().enumerate() {
+        let z = rows[lo + k].0;
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Without far returns in the hole (nothing behind the port), missing
+        // returns are the hole; with them, missing returns are edge pixels.
+        let core: Vec<&(f64, Class, bool)> = v
+            .iter()
+            .filter(|x| (x.0 - s_center).abs() <= s_half)
+            .collect();
+        let far_in_core = core.iter().filter(|x| x.1 == Class::Hole).count();
+        let drop_in_core = core.iter().filter(|x| x.2).count();
+        let walls_in_core = core.iter().filter(|x| x.1 == Class::Wall).count();
+        let drop_is_hole = far_in_core < 2 && drop_in_core >= 2;
+        let seq: Vec<(f64, Class)> = v
+            .iter()
+            .map(|&(s, c, d)| (s, if d && drop_is_hole { Class::Hole } else { c }))
+            .collect();
+        let holes: Vec<f64> = seq
+            .iter()
+            .filter(|x| x.1 == Class::Hole && (x.0 - s_center).abs() <= s_half)
+            .map(|x| x.0)
+            .collect();
+        if holes.len() < 2 || (walls_in_core > 4 * holes.len()) {
+            edges.push(RowEdges {
+                z,
+                left: None,
+                right: None,
+            });
+            continue;
+        }
+        let mut hs = holes.clone();
+        let mid = median(&mut hs);
+        let left: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 <= mid).collect();
+        let right: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 >= mid).collect();
+        edges.push(RowEdges {
+            z,
+            left: best_split(&left, true),
+            right: best_split(&right, false),
+        });
+    }
+    let mut points = Vec::new();
+    let mut rows_with_edges = 0;
+    for e in &edges {
+        let mut any = false;
+        for (s, sd) in [e.left, e.right].into_iter().flatten() {
+            points.push(FitPoint {
+                x: s,
+                y: e.z,
+                sx: sd.max(p.min_edge_sigma_mm),
+                sy: p.layer_z_sigma_mm,
+            });
+            any = true;
+        }
+        rows_with_edges += usize::from(any);
+    }
+    if rows_with_edges < p.min_layers || points.len() < 6 {
+        return Err(NotFound::NotAPort(format!(
+            "edges in only {rows_with_edges} layers"
+        )));
+    }
+    Ok((points, rows_with_edges))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use Class::{Hole, Ignore, Wall as W};
+
+    #[test]
+    fn the_split_is_midway_in_the_gap() {
+        // wall at 0..4, hole from 5: the edge is at 4.5, sigma gap / sqrt 12
+        let seq: Vec<(f64, Class)> = [(0.0, W), (2.0, W), (4.0, W), (5.0, Hole), (7.0, Hole)].into();
+        let (s, sd) = best_split(&seq, true).unwrap();
+        assert_eq!(s, 4.5);
+        assert!((sd - 1.0 / 12f64.sqrt()).abs() < 1e-12);
+        // the mirror: hole first, then wall
+        let seq: Vec<(f64, Class)> = [(0.0, Hole), (1.0, Hole), (3.0, W), (4.0, W)].into();
+        assert_eq!(best_split(&seq, false).unwrap().0, 2.0);
+    }
+
+    #[test]
+    fn a_stray_sample_costs_one_and_ignored_ones_nothing() {
+        // one stray hole sample inside the wall does not move the edge
+        let seq: Vec<(f64, Class)> = [
+            (0.0, W),
+            (1.0, Hole),
+            (2.0, W),
+            (3.0, W),
+            (3.5, Ignore),
+            (4.0, Hole),
+            (5.0, Hole),
+        ]
+        .into();
+        assert_eq!(best_split(&seq, true).unwrap().0, 3.5);
+        // all wall: no edge
+        let seq: Vec<(f64, Class)> = [(0.0, W), (1.0, W)].into();
+        assert_eq!(best_split(&seq, true), None);
+    }
+}

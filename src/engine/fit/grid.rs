@@ -1,0 +1,604 @@
+//! Stage 1, cells and grid: every sample goes into a (layer, 1° bin) cell;
+//! each bin's wall range is the lowest cluster of cell ranges that holds
+//! enough layers; hole cells are those mostly far or missing. With the
+//! angle index that answers window queries without a pass over every sample.
+
+use super::super::scan::Scan;
+use super::super::transform::wrap180;
+
+pub(super) const BINS: usize = 360;
+
+#[inline]
+pub(super) fn bin_of(a: f64) -> usize {
+    (a.floor() as i64).rem_euclid(BINS as i64) as usize
+}
+
+/// `bin_of` for a validated sample angle in [0, 360]: truncation is the
+/// floor there, and only 360 wraps. No libm call, no division.
+#[inline]
+pub(super) fn sample_bin(a: f64) -> usize {
+    debug_assert!((0.0..=360.0).contains(&a));
+    let b = a as i32 as usize; // a cheaper conversion than straight to usize
+    if b >= BINS {
+        b - BINS
+    } else {
+        b
+    }
+}
+
+/// Is sample `i` a return (`Rotation::range`, without the `Option`)?
+#[inline]
+pub(super) fn valid(d: f64, q: Option<&[u16]>, i: usize) -> bool {
+    d > 0.0 && q.is_none_or(|q| q[i] != 0)
+}
+
+/// `(sign * a).to_radians().sin_cos()`, bit for bit. Scanner angles come on
+/// a 1/64° grid (the RPLIDAR's q6 fixed point); those are looked up in a
+/// table computed once with the same call, anything else is computed.
+#[inline]
+pub(super) fn sin_cos_deg(sign: f64, a: f64) -> (f64, f64) {
+    let k = a * 64.0; // exact: a power of two
+    if (0.0..=23040.0).contains(&k) {
+        let ki = k as usize;
+        if ki as f64 == k {
+            let t = trig_table();
+            if sign > 0.0 {
+                return t.pos[ki];
+            }
+            if let Some(neg) = &t.neg {
+                return neg[ki];
+            }
+            let (s, c) = t.pos[ki];
+            return (-s, c);
+        }
+    }
+    (sign * a).to_radians().sin_cos()
+}
+
+pub(super) struct TrigTable {
+    /// `(k / 64).to_radians().sin_cos()` for k in 0..=23040
+    pub(super) pos: Vec<(f64, f64)>,
+    /// the same for the negated angles, kept only where the platform's sine
+    /// is not exactly odd (it is with glibc and musl: then `None`)
+    pub(super) neg: Option<Vec<(f64, f64)>>,
+}
+
+pub(super) fn trig_table() -> &'static TrigTable {
+    static T: std::sync::OnceLock<TrigTable> = std::sync::OnceLock::new();
+    T.get_or_init(|| {
+        let pos: Vec<(f64, f64)> = (0..=23040)
+            .map(|k| (k as f64 / 64.0).to_radians().sin_cos())
+            .collect();
+        let neg: Vec<(f64, f64)> = (0..=23040)
+            .map(|k| (-(k as f64 / 64.0)).to_radians().sin_cos())
+            .collect();
+        let odd = pos
+            .iter()
+            .zip(&neg)
+            .all(|(p, n)| (-p.0).to_bits() == n.0.to_bits() && p.1.to_bits() == n.1.to_bits());
+        TrigTable {
+            pos,
+            neg: (!odd).then_some(neg),
+        }
+    })
+}
+
+/// The (layer, bin) grid.
+pub(super) struct Grid {
+    pub(super) rows: usize,
+    /// per cell: minimum valid range (INFINITY if none)
+    pub(super) min: Vec<f64>,
+    pub(super) total: Vec<u32>,
+    /// per cell: samples that are far (behind the wall) or missing
+    pub(super) holey: Vec<u32>,
+    /// per bin: the wall range, NaN where none
+    pub(super) wall: Vec<f64>,
+    /// per cell: a hole cell or next to one (samples there may be edge pixels)
+    pub(super) near: Vec<bool>,
+}
+
+impl Grid {
+    pub(super) fn new(rows: usize) -> Grid {
+        let n = rows * BINS;
+        Grid {
+            rows,
+            min: vec![f64::INFINITY; n],
+            total: vec![0; n],
+            holey: vec![0; n],
+            wall: vec![f64::NAN; BINS],
+            near: Vec::new(),
+        }
+    }
+    #[inline]
+    pub(super) fn idx(&self, r: usize, b: usize) -> usize {
+        r * BINS + b
+    }
+    pub(super) fn is_hole(&self, r: usize, b: usize) -> bool {
+        let i = self.idx(r, b);
+        self.wall[b].is_finite() && self.total[i] > 0 && 2 * self.holey[i] > self.total[i]
+    }
+    /// Wall range per bin: the lowest cluster of cell ranges holding a quarter
+    /// of the layers (at least 3). Nearer clusters that are too small (a table
+    /// edge, stray returns) are passed over; the port's far cells lie above.
+    pub(super) fn find_walls(&mut self, jump: f64) {
+        let rows = self.rows;
+        let mut col = Vec::with_capacity(rows);
+        for b in 0..BINS {
+            col.clear();
+            col.extend(
+                (0..rows)
+                    .map(|r| self.min[r * BINS + b])
+                    .filter(|v| v.is_finite()),
+            );
+            if col.len() < 3 {
+                continue;
+            }
+            col.sort_by(|a, b| a.total_cmp(b));
+            let need = (rows / 4).max(3);
+            let band = (jump / 2.0).max(3.0);
+            // j = the first index with col[j] > col[i] + band (a partition
+            // point that only moves up as i does)
+            let mut j = 0;
+            for i in 0..col.len() {
+                j = j.max(i);
+                while j < col.len() && col[j] <= col[i] + band {
+                    j += 1;
+                }
+                if j - i >= need {
+                    self.wall[b] = col[(i + j) / 2];
+                    break;
+                }
+            }
+        }
+    }
+    /// The hole mask, then each cell's 3×3 neighbourhood of it (rows clamped,
+    /// bins around the circle).
+    pub(super) fn find_near(&mut self) {
+        let rows = self.rows;
+        let mut hole = vec![false; rows * BINS];
+        for r in 0..rows {
+            for b in 0..BINS {
+                hole[r * BINS + b] = self.is_hole(r, b);
+            }
+        }
+        // rows first: a hole in the row below, this one or the one above
+        let mut vert = vec![false; rows * BINS];
+        for r in 0..rows {
+            let (r0, r1) = (r.saturating_sub(1), (r + 1).min(rows - 1));
+            for b in 0..BINS {
+                vert[r * BINS + b] = hole[r0 * BINS + b] | hole[r * BINS + b] | hole[r1 * BINS + b];
+            }
+        }
+        // then the bins either side, around the circle
+        let mut near = vec![false; rows * BINS];
+        for r in 0..rows {
+            let v = &vert[r * BINS..(r + 1) * BINS];
+            for b in 0..BINS {
+                near[r * BINS + b] = v[(b + BINS - 1) % BINS] | v[b] | v[(b + 1) % BINS];
+            }
+        }
+        self.near = near;
+    }
+}
+
+/// Which samples a grid is built from.
+#[derive(Clone, Copy)]
+pub(super) enum Span {
+    All,
+    /// `lo <= a <= hi`, the port window's test
+    Window(f64, f64),
+    /// a superset of the angles near a centre: enough for every cell a
+    /// query of those angles (and its neighbours) looks at to be complete
+    Around(Intervals),
+}
+
+/// The grid of the samples in `span`: ranges and totals, the wall per bin,
+/// the far counts, the hole neighbourhoods. Only the samples in the span are
+/// visited (by binary search in each rotation's angle order).
+pub(super) fn build_grid(
+    scan: &Scan,
+    rows: &[(f64, Vec<usize>)],
+    ix: &AngleIndex,
+    span: Span,
+    jump: f64,
+) -> Grid {
+    let mut g = Grid::new(rows.len());
+    let ranges = |ri: usize| -> [(usize, usize); 2] {
+        let ang = ix.angles(scan, ri);
+        match span {
+            Span::All => [(0, ang.len()), (0, 0)],
+            Span::Window(lo, hi) => {
+                let p0 = partition_near(ang, lo, |a| a < lo);
+                let p1 = partition_near(ang, hi, |a| a <= hi).max(p0);
+                [(p0, p1), (0, 0)]
+            }
+            Span::Around(iv) => ix.ranges(scan, ri, &iv),
+        }
+    };
+    // visits (original index, angle) of the span's samples of rotation `ri`
+    #[inline(always)]
+    fn visit(
+        ix: &AngleIndex,
+        scan: &Scan,
+        ri: usize,
+        ranges: [(usize, usize); 2],
+        mut f: impl FnMut(usize, f64),
+    ) {
+        let ang = ix.angles(scan, ri);
+        for (p0, p1) in ranges {
+            match &ix.sorted[ri] {
+                None => {
+                    for (k, &a) in ang[p0..p1].iter().enumerate() {
+                        f(p0 + k, a);
+                    }
+                }
+                Some((_, idx)) => {
+                    for (&i, &a) in idx[p0..p1].iter().zip(&ang[p0..p1]) {
+                        f(i as usize, a);
+                    }
+                }
+            }
+        }
+    }
+    for (r, (_, rots)) in rows.iter().enumerate() {
+        let base = r * BINS;
+        for &ri in rots {
+            let rot = &scan.rotations[ri];
+            let q = rot.quality.as_deref();
+            let dist = &rot.distance_mm[..];
+            let (total, min) = (
+                &mut g.total[base..base + BINS],
+                &mut g.min[base..base + BINS],
+            );
+            visit(ix, scan, ri, ranges(ri), |i, a| {
+                let b = sample_bin(a);
+                total[b] += 1;
+                let d = dist[i];
+                if valid(d, q, i) && d < min[b] {
+                    min[b] = d;
+                }
+            });
+        }
+    }
+    g.find_walls(jump);
+    for (r, (_, rots)) in rows.iter().enumerate() {
+        let base = r * BINS;
+        for &ri in rots {
+            let rot = &scan.rotations[ri];
+            let q = rot.quality.as_deref();
+            let dist = &rot.distance_mm[..];
+            let (wall, holey) = (&g.wall[..], &mut g.holey[base..base + BINS]);
+            visit(ix, scan, ri, ranges(ri), |i, a| {
+                let b = sample_bin(a);
+                let w = wall[b];
+                // far: no return, or a return behind the wall
+                let d = dist[i];
+                if w.is_finite() && (!valid(d, q, i) || d > w + jump) {
+                    holey[b] += 1;
+                }
+            });
+        }
+    }
+    g.find_near();
+    g
+}
+
+/// Every rotation's samples in angle order, so that a window of angles is
+/// found by binary search instead of a pass over every sample.
+pub(super) struct AngleIndex {
+    /// per rotation: `None` when already in ascending order, else the sorted
+    /// angles and their original indices
+    pub(super) sorted: Vec<Option<(Vec<f64>, Vec<u32>)>>,
+}
+
+/// Angle intervals that hold every `a` in [0, 360] with
+/// `wrap180(a - center).abs() <= half` (a superset: the exact test follows).
+#[derive(Clone, Copy)]
+pub(super) struct Intervals {
+    pub(super) iv: [(f64, f64); 2],
+    pub(super) n: usize,
+}
+
+impl Intervals {
+    pub(super) fn new(center: f64, half: f64) -> Intervals {
+        const EPS: f64 = 1e-6;
+        let all = Intervals {
+            iv: [(f64::NEG_INFINITY, f64::INFINITY); 2],
+            n: 1,
+        };
+        if !(center.is_finite() && half.is_finite()) || half + EPS >= 179.0 {
+            return all;
+        }
+        let c = center.rem_euclid(360.0);
+        let (lo, hi) = (c - half - EPS, c + half + EPS);
+        if lo < 0.0 {
+            Intervals {
+                iv: [(0.0, hi), (lo + 360.0, 360.0)],
+                n: 2,
+            }
+        } else if hi > 360.0 {
+            Intervals {
+                iv: [(0.0, hi - 360.0), (lo, 360.0)],
+                n: 2,
+            }
+        } else {
+            Intervals {
+                iv: [(lo, hi), (0.0, -1.0)],
+                n: 1,
+            }
+        }
+    }
+}
+
+impl AngleIndex {
+    pub(super) fn new(scan: &Scan) -> AngleIndex {
+        let sorted = scan
+            .rotations
+            .iter()
+            .map(|rot| {
+                let a = &rot.angle_deg;
+                // a count, not an early exit: it vectorises
+                let descents: usize = a.windows(2).map(|w| (w[0] > w[1]) as usize).sum();
+                if descents == 0 {
+                    return None;
+                }
+                let mut idx: Vec<u32> = (0..a.len() as u32).collect();
+                idx.sort_by(|&x, &y| a[x as usize].total_cmp(&a[y as usize]));
+                let ang = idx.iter().map(|&i| a[i as usize]).collect();
+                Some((ang, idx))
+            })
+            .collect();
+        AngleIndex { sorted }
+    }
+    #[inline]
+    pub(super) fn angles<'a>(&'a self, scan: &'a Scan, ri: usize) -> &'a [f64] {
+        match &self.sorted[ri] {
+            None => &scan.rotations[ri].angle_deg,
+            Some((a, _)) => a,
+        }
+    }
+    /// Ranges of sorted positions of rotation `ri` covering the intervals.
+    pub(super) fn ranges(&self, scan: &Scan, ri: usize, iv: &Intervals) -> [(usize, usize); 2] {
+        let ang = self.angles(scan, ri);
+        let mut out = [(0, 0); 2];
+        for (o, &(lo, hi)) in out.iter_mut().zip(&iv.iv[..iv.n]) {
+            let p0 = partition_near(ang, lo, |a| a < lo);
+            let p1 = partition_near(ang, hi, |a| a <= hi).max(p0);
+            *o = (p0, p1);
+        }
+        out
+    }
+    /// Calls `f(original index, sorted position, angle)` for every sample of
+    /// rotation `ri` with `wrap180(a - center).abs() <= half`, in the
+    /// rotation's original order (as a pass over all samples would).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn visit(
+        &self,
+        scan: &Scan,
+        ri: usize,
+        center: f64,
+        half: f64,
+        ranges: [(usize, usize); 2],
+        scratch: &mut Vec<(u32, u32)>,
+        mut f: impl FnMut(usize, usize, f64),
+    ) {
+        match &self.sorted[ri] {
+            None => {
+                let ang = &scan.rotations[ri].angle_deg;
+                for &(p0, p1) in &ranges {
+                    for (p, &a) in ang[p0..p1].iter().enumerate() {
+                        if wrap180(a - center).abs() <= half {
+                            f(p0 + p, p0 + p, a);
+                        }
+                    }
+                }
+            }
+            Some((ang, idx)) => {
+                scratch.clear();
+                for &(p0, p1) in &ranges {
+                    for p in p0..p1 {
+                        if wrap180(ang[p] - center).abs() <= half {
+                            scratch.push((idx[p], p as u32));
+                        }
+                    }
+                }
+                scratch.sort_unstable();
+                for &(i, p) in scratch.iter() {
+                    f(i as usize, p as usize, ang[p as usize]);
+                }
+            }
+        }
+    }
+}
+
+/// `ang.partition_point(pred)` for angles sorted in [0, 360], starting from
+/// where `at` would lie if the samples were evenly spread and walking from
+/// there (a few steps), instead of a binary search's chain of dependent loads.
+#[inline]
+pub(super) fn partition_near(ang: &[f64], at: f64, pred: impl Fn(f64) -> bool) -> usize {
+    let n = ang.len();
+    let g = if at.is_finite() {
+        ((at / 360.0 * n as f64).max(0.0) as usize).min(n)
+    } else if at > 0.0 {
+        n
+    } else {
+        0
+    };
+    let mut p = g;
+    if p < n && pred(ang[p]) {
+        while p < n && pred(ang[p]) {
+            p += 1;
+        }
+    } else {
+        while p > 0 && !pred(ang[p - 1]) {
+            p -= 1;
+        }
+    }
+    p
+}
+
+/// The scan with its angle index: what the window queries need.
+pub(super) struct Samples<'a> {
+    pub(super) scan: &'a Scan,
+    pub(super) rows: &'a [(f64, Vec<usize>)],
+    pub(super) index: AngleIndex,
+    pub(super) scratch: Vec<(u32, u32)>,
+}
+
+impl<'a> Samples<'a> {
+    pub(super) fn new(scan: &'a Scan, rows: &'a [(f64, Vec<usize>)]) -> Samples<'a> {
+        Samples {
+            scan,
+            rows,
+            index: AngleIndex::new(scan),
+            scratch: Vec::new(),
+        }
+    }
+}
+
+/// Sensor-frame samples near an angle: (sensor angle rad, range or None, row, scan angle).
+pub(super) struct Near {
+    pub(super) theta: f64,
+    pub(super) range: Option<f64>,
+    pub(super) row: usize,
+}
+
+pub(super) fn gather(
+    sm: &mut Samples,
+    row_range: (usize, usize),
+    center_deg: f64,
+    half_deg: f64,
+) -> Vec<Near> {
+    let scan = sm.scan;
+    let sign = scan.sensor.direction.sign();
+    let iv = Intervals::new(center_deg, half_deg);
+    let mut out = Vec::new();
+    for (r, (_, rots)) in sm
+        .rows
+        .iter()
+        .enumerate()
+        .take(row_range.1 + 1)
+        .skip(row_range.0)
+    {
+        for &ri in rots {
+            let rot = &scan.rotations[ri];
+            let ranges = sm.index.ranges(scan, ri, &iv);
+            sm.index.visit(
+                scan,
+                ri,
+                center_deg,
+                half_deg,
+                ranges,
+                &mut sm.scratch,
+                |i, _, a| {
+                    out.push(Near {
+                        theta: (sign * a).to_radians(),
+                        range: rot.range(i),
+                        row: r,
+                    })
+                },
+            );
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::super::scan::{AngleDirection, Rotation, SensorPose};
+    use super::*;
+
+    #[test]
+    fn bins_and_intervals() {
+        assert_eq!((bin_of(0.0), bin_of(359.9), bin_of(360.0), bin_of(-0.5)), (0, 359, 0, 359));
+        assert_eq!((sample_bin(0.0), sample_bin(180.7), sample_bin(360.0)), (0, 180, 0));
+        // an interval across 0° splits in two
+        let iv = Intervals::new(2.0, 5.0);
+        assert_eq!(iv.n, 2);
+        let inside = |a: f64| iv.iv[..iv.n].iter().any(|&(lo, hi)| lo <= a && a <= hi);
+        for a in [0.0, 6.9, 357.1, 359.9] {
+            assert!(inside(a), "{a}");
+        }
+        assert!(!inside(8.0) && !inside(350.0));
+        assert_eq!(Intervals::new(100.0, 179.5).iv[0].0, f64::NEG_INFINITY);
+    }
+
+    #[test]
+    fn partition_near_is_partition_point() {
+        let ang: Vec<f64> = (0..700).map(|k| (k as f64 * 0.514).min(360.0)).collect();
+        for at in [-1.0, 0.0, 0.3, 100.0, 200.26, 359.0, 360.0, 400.0] {
+            assert_eq!(
+                partition_near(&ang, at, |a| a < at),
+                ang.partition_point(|&a| a < at),
+                "{at}"
+            );
+        }
+    }
+
+    #[test]
+    fn sin_cos_table_is_bit_exact() {
+        for k in [0u32, 1, 64, 11_520, 23_039, 23_040] {
+            let a = k as f64 / 64.0;
+            for sign in [-1.0, 1.0] {
+                let want = (sign * a).to_radians().sin_cos();
+                let got = sin_cos_deg(sign, a);
+                assert_eq!((got.0.to_bits(), got.1.to_bits()), (want.0.to_bits(), want.1.to_bits()));
+            }
+        }
+    }
+
+    /// A wall at 300 mm all around, with a hole (no return) at 170-175° in
+    /// layers 3-6 of 10.
+    fn holed_scan() -> (Scan, Vec<(f64, Vec<usize>)>) {
+        let rotations: Vec<Rotation> = (0..10)
+            .map(|r| {
+                let angle_deg: Vec<f64> = (0..720).map(|k| k as f64 * 0.5).collect();
+                let distance_mm = angle_deg
+                    .iter()
+                    .map(|&a| if (3..=6).contains(&r) && (170.0..176.0).contains(&a) { 0.0 } else { 300.0 })
+                    .collect();
+                Rotation {
+                    z_mm: r as f64 * 2.0,
+                    angle_deg,
+                    distance_mm,
+                    quality: None,
+                }
+            })
+            .collect();
+        let scan = Scan {
+            sensor: SensorPose::new(0.0, 0.0, 0.0, AngleDirection::Cw),
+            rotations,
+        };
+        let rows = super::super::super::scan::group_by_height(&scan.rotations);
+        (scan, rows)
+    }
+
+    #[test]
+    fn the_grid_finds_the_wall_and_the_hole() {
+        let (scan, rows) = holed_scan();
+        let ix = AngleIndex::new(&scan);
+        assert!(ix.sorted.iter().all(|s| s.is_none()), "already in order");
+        for span in [Span::All, Span::Window(150.0, 200.0)] {
+            let g = build_grid(&scan, &rows, &ix, span, 12.0);
+            assert_eq!(g.wall[172], 300.0);
+            assert!(g.is_hole(4, 172) && g.is_hole(3, 175));
+            assert!(!g.is_hole(2, 172) && !g.is_hole(4, 176) && !g.is_hole(4, 169));
+            // the neighbourhood reaches one row and one bin around the hole
+            assert!(g.near[g.idx(2, 169)] && !g.near[g.idx(1, 172)] && !g.near[g.idx(4, 177)]);
+        }
+        // a window leaves the rest of the circle out
+        let g = build_grid(&scan, &rows, &ix, Span::Window(150.0, 200.0), 12.0);
+        assert!(g.wall[10].is_nan() && g.total[g.idx(0, 10)] == 0);
+    }
+
+    #[test]
+    fn gather_visits_the_window_in_every_row() {
+        let (scan, rows) = holed_scan();
+        let mut sm = Samples::new(&scan, &rows);
+        let near = gather(&mut sm, (2, 4), 172.0, 3.0);
+        // rows 2, 3 and 4; 169..=175 at 0.5° steps: 13 samples each
+        assert_eq!(near.len(), 3 * 13);
+        assert_eq!(near.iter().filter(|s| s.range.is_none()).count(), 2 * 11);
+        assert!(near.iter().all(|s| (s.theta + 172f64.to_radians()).abs() <= 3.01f64.to_radians()));
+    }
+}

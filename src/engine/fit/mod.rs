@@ -1,0 +1,263 @@
+//! The default method: fuse every layer and rotation, place edges finer than
+//! one beam step, fit a circle, and know the uncertainty.
+//!
+//! 1. Cells: every sample goes into a (layer, 1° bin) cell. Each bin's wall
+//!    range is the lowest cluster of cell ranges that holds enough layers.
+//! 2. Candidates: cells whose samples are mostly far or missing form
+//!    connected components. A port is one bounded on all four sides: by wall
+//!    in the layers below and above and in the bins left and right.
+//! 3. The wall (and the reference plane) are robust line fits to the
+//!    samples around the candidate (the port, what is behind it and stray
+//!    returns are outliers). The reference fit corrects the yaw.
+//! 4. Edges: each layer's rotations are pooled and projected onto the wall;
+//!    an edge is placed at the split that best separates wall samples from
+//!    hole samples, so its precision is the pooled sample spacing, not the
+//!    beam step.
+//! 5. A circle is fitted to the edges in wall coordinates (Taubin start,
+//!    Levenberg–Marquardt, optional radius prior, outlier rejection), and the
+//!    covariance, with the pose's own uncertainty, gives the confidence.
+//!
+//! One module per stage: [`grid`] (1), [`candidates`] (2), [`wall`] (3),
+//! [`edges`] (4), [`circle`] (5) and [`confidence`] (6); this module runs
+//! them in order.
+
+mod candidates;
+mod circle;
+mod confidence;
+mod edges;
+mod grid;
+mod wall;
+
+use super::geom::FitPoint;
+use super::scan::{group_by_height, Scan};
+use super::transform::corrected_yaw;
+use super::{LocateConfig, LocateError, Location, NotFound};
+use candidates::{components, screen, Component, Reasons};
+use grid::{build_grid, gather, Grid, Intervals, Samples, Span};
+use nalgebra::Vector3;
+use wall::{fit_reference, fit_wall, Wall};
+
+/// Tunables of the fit method, with explicit tolerances.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitParams {
+    /// A sample this much farther than the wall is "behind" the port (mm).
+    pub hole_jump_mm: f64,
+    /// Wall band: residuals within max(k sigma, floor) are wall.
+    pub wall_band_sigmas: f64,
+    pub wall_band_floor_mm: f64,
+    /// A port must span at least this many layers.
+    pub min_layers: usize,
+    /// 1-sigma of the radius prior, as a fraction of the nominal radius plus a floor.
+    pub radius_prior_fraction: f64,
+    pub radius_prior_floor_mm: f64,
+    /// A fitted radius farther than this fraction from the nominal is no port.
+    pub radius_tolerance_fraction: f64,
+    /// The circle fit must explain the edges this well (reduced chi-square).
+    pub max_chi2_per_dof: f64,
+    /// At most this fraction of edge points may be rejected as outliers.
+    pub max_outlier_fraction: f64,
+    /// Floor on an edge point's placement sigma (mm).
+    pub min_edge_sigma_mm: f64,
+    /// 1-sigma of a layer's effective height (mm): the beam's vertical footprint.
+    pub layer_z_sigma_mm: f64,
+    /// Wall and reference fits grow along their plane up to this half-angle.
+    pub wall_grow_deg: f64,
+    /// Scale on the circle fit's covariance. Edge placements are not quite
+    /// independent errors uniform within their gaps (the footprint mixes
+    /// neighbours); the calibration study (tests/engine_calibration.rs)
+    /// measured this factor, and guards it.
+    pub fit_covariance_scale: f64,
+}
+
+impl Default for FitParams {
+    fn default() -> Self {
+        FitParams {
+            hole_jump_mm: 12.0,
+            wall_band_sigmas: 4.0,
+            wall_band_floor_mm: 4.0,
+            min_layers: 3,
+            radius_prior_fraction: 0.05,
+            radius_prior_floor_mm: 0.5,
+            radius_tolerance_fraction: 0.25,
+            max_chi2_per_dof: 30.0,
+            max_outlier_fraction: 0.3,
+            min_edge_sigma_mm: 0.05,
+            layer_z_sigma_mm: 0.15,
+            wall_grow_deg: 50.0,
+            fit_covariance_scale: 1.6,
+        }
+    }
+}
+
+/// What the fit found for one candidate, before the world transform.
+struct Found {
+    wall: Wall,
+    yaw_deg: f64,
+    /// The variance of the yaw measured from a reference; `None`: nominal.
+    yaw_var_rad2: Option<f64>,
+    ref_beta_deg: Option<f64>,
+    ref_sigma_deg: Option<f64>,
+    circle: super::geom::CircleFit,
+    unconstrained_r: Option<f64>,
+    points: Vec<FitPoint>,
+    rows_with_edges: usize,
+    span_deg: (f64, f64),
+}
+
+impl Found {
+    /// The centre in the sensor frame (ccw), z up.
+    fn sensor_centre(&self) -> Vector3<f64> {
+        let (s, c) = self.wall.foot_angle.sin_cos();
+        let k = self.circle.circle;
+        Vector3::new(
+            c * self.wall.dist - s * k.cx,
+            s * self.wall.dist + c * k.cx,
+            k.cy,
+        )
+    }
+}
+
+fn analyse(
+    sm: &mut Samples,
+    grid: &Grid,
+    comp: &Component,
+    cfg: &LocateConfig,
+    reference: Option<(Wall, f64, f64)>,
+) -> Result<Found, NotFound> {
+    let p = &cfg.fit;
+    let (scan, rows) = (sm.scan, sm.rows);
+    let ext = (2.5 * comp.half_span_deg).max(comp.half_span_deg + 8.0);
+    let all_rows = (0, rows.len() - 1);
+    let near = gather(sm, all_rows, comp.center_deg, ext);
+    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg)
+        .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
+    let wall = Wall::from_fit(&first);
+    if wall.sigma > 15.0 {
+        return Err(NotFound::NotAPort(format!(
+            "the wall around it is not flat ({:.1} mm)",
+            wall.sigma
+        )));
+    }
+    let band = (p.wall_band_sigmas * wall.sigma).max(p.wall_band_floor_mm);
+    let jump = p.hole_jump_mm.max(band + 2.0);
+    let sign = scan.sensor.direction.sign();
+    let c_theta = (sign * comp.center_deg).to_radians();
+    let half = comp.half_span_deg.to_radians();
+    // the wall's range along each sample's beam, computed once (NaN: no return)
+    let wall_range: Vec<f64> = near
+        .iter()
+        .map(|s| s.range.map_or(f64::NAN, |_| wall.range_at(s.theta)))
+        .collect();
+    if !wall::framed_on_both_sides(&near, &wall_range, c_theta, half, band) {
+        return Err(NotFound::NotAPort(
+            "the hole is not framed by wall on both sides".into(),
+        ));
+    }
+
+    // Yaw: from the reference plane when given.
+    let (yaw_deg, yaw_var, ref_beta, ref_sigma) = match reference {
+        Some((rw, beta, ideal)) => {
+            let yaw = corrected_yaw(scan.sensor.direction, scan.sensor.yaw_deg, beta, ideal);
+            (
+                yaw,
+                Some(rw.var_angle),
+                Some(beta),
+                Some(rw.var_angle.sqrt().to_degrees()),
+            )
+        }
+        // the yaw prior enters with the pose (src/engine/pose.rs)
+        None => (scan.sensor.yaw_deg, None, None, None),
+    };
+
+    // Edges per layer, then the circle through them.
+    let frame = edges::Frame {
+        wall: &wall,
+        c_theta,
+        half,
+        band,
+        jump,
+    };
+    let (points, rows_with_edges) = edges::edge_points(&near, &wall_range, rows, comp, &frame, p)?;
+    let fitted = circle::fit_port_circle(&points, cfg, rows)?;
+    let (circle, unconstrained) = (fitted.fit, fitted.unconstrained_r);
+    let c = circle.circle;
+    let to_deg = |s: f64| (wall.foot_angle + (s / wall.dist).atan()).to_degrees() * sign;
+    let a1 = to_deg(c.cx - c.r).rem_euclid(360.0);
+    let a2 = to_deg(c.cx + c.r).rem_euclid(360.0);
+    Ok(Found {
+        wall,
+        yaw_deg,
+        yaw_var_rad2: yaw_var,
+        ref_beta_deg: ref_beta,
+        ref_sigma_deg: ref_sigma,
+        circle,
+        unconstrained_r: unconstrained,
+        points,
+        rows_with_edges,
+        span_deg: (a1.min(a2), a1.max(a2)),
+    })
+}
+
+pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> {
+    let p = &cfg.fit;
+    let rows = group_by_height(&scan.rotations);
+    if rows.len() < p.min_layers + 2 {
+        return Err(LocateError::PortNotFound(NotFound::TooFewLayers));
+    }
+    let mut sm = Samples::new(scan, &rows);
+    let window_span = cfg
+        .window_deg
+        .map_or(Span::All, |(lo, hi)| Span::Window(lo, hi));
+    let grid = build_grid(scan, &rows, &sm.index, window_span, p.hole_jump_mm);
+    // The reference plane may lie outside the port window: its fit looks at
+    // a grid of all samples, needed only around the reference window.
+    let full_grid = match (&cfg.reference, cfg.window_deg) {
+        (Some(r), Some(_)) => {
+            let (lo, hi) = r.window_deg;
+            let reach = ((hi - lo) / 2.0).max(p.wall_grow_deg);
+            let span = Span::Around(Intervals::new((lo + hi) / 2.0, reach + 3.0));
+            Some(build_grid(scan, &rows, &sm.index, span, p.hole_jump_mm))
+        }
+        _ => None,
+    };
+    let reference = match &cfg.reference {
+        Some(r) => {
+            let full = full_grid.as_ref().unwrap_or(&grid);
+            let (w, beta) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
+            Some((w, beta, r.ideal_deg))
+        }
+        None => None,
+    };
+    let mut reason = Reasons::default();
+    let cands = screen(components(&grid), &grid, &rows, cfg, &mut reason);
+    let n_cands = cands.len();
+    let mut found: Vec<Found> = Vec::new();
+    for c in &cands {
+        match analyse(&mut sm, &grid, &c.comp, cfg, reference) {
+            Ok(f) => found.push(f),
+            Err(r) => reason.note(r),
+        }
+    }
+    // One port can show as several components (a row of edge pixels splits
+    // it): candidates that found the same circle are one port.
+    found.sort_by_key(|f| std::cmp::Reverse(f.circle.inlier.iter().filter(|u| **u).count()));
+    let mut distinct: Vec<Found> = Vec::new();
+    for f in found {
+        let c = f.sensor_centre();
+        if !distinct
+            .iter()
+            .any(|d| (d.sensor_centre() - c).norm() < d.circle.circle.r.max(f.circle.circle.r))
+        {
+            distinct.push(f);
+        }
+    }
+    let mut found = distinct;
+    if found.len() > 1 {
+        return Err(LocateError::PortNotFound(NotFound::Ambiguous(found.len())));
+    }
+    let Some(f) = found.pop() else {
+        return Err(LocateError::PortNotFound(reason.into_reason()));
+    };
+    let r = confidence::to_location(scan, cfg, f, &rows, n_cands);
+    Ok(r)
+}
