@@ -56,16 +56,21 @@ fn a1_capstone_splits_where_theta_wraps() {
     assert_eq!(rots.len(), 166);
     let n: usize = rots.iter().map(|r| r.len()).sum();
     assert_eq!(n, 102_470);
+    let mut short = 0;
     for (k, r) in rots.iter().enumerate().skip(1) {
         // each turn is one sorted batch: ascending, 0 to 360, 500-800 samples
+        // (a few batches of the recording end early, at 352° in turn 81)
         assert!(r.angle_deg.windows(2).all(|w| w[0] <= w[1]), "turn {k}");
-        assert!(r.angle_deg[0] < 2.0 && *r.angle_deg.last().unwrap() > 358.0, "turn {k}");
+        let last = *r.angle_deg.last().unwrap();
+        assert!(r.angle_deg[0] < 2.0 && last > 350.0, "turn {k}");
+        short += usize::from(last < 358.0);
         assert!((500..800).contains(&r.len()), "turn {k}: {}", r.len());
         // express mode: Q is 47 or 0, whole millimetres
         let q = r.quality.as_ref().unwrap();
         assert!(q.iter().all(|&q| q == 47 || q == 0));
         assert!(r.distance_mm.iter().all(|d| d.fract() == 0.0));
     }
+    assert!(short <= 8, "{short} turns end early");
     // the sync-flagged sample sits at its sorted angle inside a turn, not first
     let text = real(A1_CAPSTONE);
     let s_thetas: Vec<f64> = text
@@ -74,7 +79,9 @@ fn a1_capstone_splits_where_theta_wraps() {
         .map(|l| l.split_whitespace().nth(2).unwrap().parse().unwrap())
         .collect();
     assert_eq!(s_thetas.len(), 166);
-    assert!(s_thetas.iter().all(|&t| t > 340.0), "{s_thetas:?}");
+    // (8 batches carry it at 0.00 with no return: the same batch order)
+    let sorted_in = s_thetas.iter().filter(|&&t| t > 350.0).count();
+    assert!(sorted_in >= 158, "{s_thetas:?}");
 }
 
 #[test]

@@ -76,6 +76,24 @@ pub(super) fn fit_port_circle(
     if c.cy - c.r < zmin || c.cy + c.r > zmax {
         return Err(NotFound::OutsideScannedHeights);
     }
+    // Every layer through the circle's middle sees the hole: a "circle"
+    // through edges in a few scattered layers of a tall span is clutter (a
+    // real room stacked as layers shows such).
+    let inner: Vec<f64> = rows
+        .iter()
+        .map(|r| r.0)
+        .filter(|z| (z - c.cy).abs() <= 0.7 * c.r)
+        .collect();
+    let with_edges = inner
+        .iter()
+        .filter(|&&z| points.iter().any(|q| (q.y - z).abs() < 1e-6))
+        .count();
+    if with_edges < 3.max(inner.len().div_ceil(2)) {
+        return Err(NotFound::NotAPort(format!(
+            "edges in only {with_edges} of the {} layers through its middle",
+            inner.len()
+        )));
+    }
     let on_side = |left: bool| {
         circle
             .inlier
@@ -148,5 +166,12 @@ mod tests {
             .filter(|p| p.x > 0.0)
             .collect();
         assert!(fit_port_circle(&half, &LocateConfig::default(), &rows(&zs)).is_err());
+        // edges in 3 scattered layers of the 14 through the middle
+        let sparse: Vec<FitPoint> = ring(0.0, 170.0, 20.0, &zs)
+            .into_iter()
+            .filter(|p| [160.0, 170.0, 180.0].contains(&p.y))
+            .collect();
+        let e = fit_port_circle(&sparse, &cfg, &rows(&zs)).err();
+        assert!(matches!(&e, Some(NotFound::NotAPort(m)) if m.contains("3 of the")), "{e:?}");
     }
 }
