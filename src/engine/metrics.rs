@@ -119,9 +119,62 @@ pub fn fuse(
     })
 }
 
+/// One bin of a reliability table: answers whose confidence fell in
+/// `[lo, hi)`, their mean confidence and how many were within tolerance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReliabilityBin {
+    pub lo: f64,
+    pub hi: f64,
+    pub n: usize,
+    pub mean_confidence: f64,
+    pub hit_rate: f64,
+}
+
+/// The reliability table of (confidence, hit) pairs over `bins` equal bins
+/// of [0, 1] (the last one closed), and the expected calibration error:
+/// the count-weighted mean of |mean confidence - hit rate| over the bins.
+pub fn reliability(pairs: &[(f64, bool)], bins: usize) -> (Vec<ReliabilityBin>, f64) {
+    let bins = bins.max(1);
+    let mut out: Vec<ReliabilityBin> = (0..bins)
+        .map(|k| ReliabilityBin {
+            lo: k as f64 / bins as f64,
+            hi: (k + 1) as f64 / bins as f64,
+            n: 0,
+            mean_confidence: 0.0,
+            hit_rate: 0.0,
+        })
+        .collect();
+    for &(c, hit) in pairs {
+        let k = ((c.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1);
+        out[k].n += 1;
+        out[k].mean_confidence += c;
+        out[k].hit_rate += f64::from(u8::from(hit));
+    }
+    let mut ece = 0.0;
+    for b in &mut out {
+        if b.n > 0 {
+            b.mean_confidence /= b.n as f64;
+            b.hit_rate /= b.n as f64;
+            ece += b.n as f64 * (b.mean_confidence - b.hit_rate).abs();
+        }
+    }
+    let total = pairs.len().max(1) as f64;
+    (out, ece / total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reliability_by_hand() {
+        // bin [0.8, 1]: 0.9 and 0.9, one hit: |0.9 - 0.5|; bin [0, 0.2): 0.1, a miss: 0.1
+        let (t, ece) = reliability(&[(0.9, true), (0.9, false), (0.1, false), (1.0, true)], 5);
+        assert_eq!((t[4].n, t[0].n, t[2].n), (3, 1, 0));
+        assert!((t[4].mean_confidence - 2.8 / 3.0).abs() < 1e-12);
+        assert!((t[4].hit_rate - 2.0 / 3.0).abs() < 1e-12);
+        assert!((ece - (3.0 * (2.8 / 3.0 - 2.0 / 3.0) + 0.1) / 4.0).abs() < 1e-12);
+    }
 
     #[test]
     fn paper_figures_by_the_formulas() {

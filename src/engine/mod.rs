@@ -10,6 +10,7 @@ pub mod prob;
 pub mod scan;
 pub mod sim;
 pub mod spline;
+pub mod study;
 pub mod transform;
 
 use nalgebra::Matrix3;

@@ -431,6 +431,69 @@ impl Scene {
     }
 }
 
+/// One scene of the operating envelope (issue 11) and what its request
+/// declares: drawn deterministically from a seed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvelopeScene {
+    pub scene: Scene,
+    /// Range from the scanner to the wall (mm).
+    pub range_mm: f64,
+    /// The radius the request declares (the true one rounded to the mm).
+    pub nominal_radius_mm: f64,
+}
+
+impl Scene {
+    /// A scene of the operating envelope: range 250-900 mm, port radius
+    /// 10-35 mm, 1-5 rotations, layers every 2-4 mm, range noise 0.5-2.5
+    /// times the A1's, 30-90 % of the mixed pixels dropped, a surface behind
+    /// the port or none, yaw error up to ±5° (a reference measures it), the
+    /// port centre up to ±30 mm off the window's centre, at least 6 mm of
+    /// wall scanned above and below it; the declared pose sigmas are a
+    /// calibrated rig's (tilt 0.01-0.05°, position 0.05 mm), and the true
+    /// tilt and offset are drawn from them.
+    pub fn envelope(seed: u64) -> EnvelopeScene {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_e0e1_09e5);
+        let mut s = Scene::paper(PaperPosition::Front);
+        let range = rng.gen_range(250.0..900.0);
+        let radius: f64 = rng.gen_range(10.0..35.0);
+        s.sensor.y_mm = s.wall_y_mm + range;
+        s.back_wall_y_mm = Some(s.sensor.y_mm + 1100.0);
+        s.sensor.x_mm = 305.0 + rng.gen_range(-30.0..30.0);
+        s.rotations_per_layer = rng.gen_range(1..=5);
+        s.z_step_mm = rng.gen_range(2.0..4.0);
+        let k = rng.gen_range(0.5..2.5);
+        s.lidar.noise_mm *= k;
+        s.lidar.noise_fraction *= k;
+        s.lidar.mixed_dropout_p = rng.gen_range(0.3..0.9);
+        s.behind_mm = rng.gen_bool(0.5).then(|| rng.gen_range(20.0..200.0));
+        s.yaw_error_deg = rng.gen_range(-5.0..5.0);
+        let cz = 170.0;
+        s.port = Some(PortSpec {
+            x_mm: 305.0,
+            z_mm: cz,
+            radius_mm: radius,
+        });
+        s.z_start_mm = cz - radius - 6.0 - rng.gen_range(0.0..10.0);
+        // one step more: the last layer lies at least 6 mm above the port
+        s.z_end_mm = cz + radius + 6.0 + rng.gen_range(0.0..10.0) + s.z_step_mm;
+        s.sensor.tilt_sigma_deg = [0.01, 0.02, 0.05][rng.gen_range(0..3)];
+        s.sensor.position_sigma_mm = 0.05;
+        let t = Normal::new(0.0, s.sensor.tilt_sigma_deg).unwrap();
+        let (tx, ty): (f64, f64) = (t.sample(&mut rng), t.sample(&mut rng));
+        let p = Normal::new(0.0, s.sensor.position_sigma_mm).unwrap();
+        s.mount = MountError {
+            offset_mm: [p.sample(&mut rng), p.sample(&mut rng), p.sample(&mut rng)],
+            tilt_deg: tx.hypot(ty),
+            tilt_dir_deg: ty.atan2(tx).to_degrees(),
+        };
+        EnvelopeScene {
+            scene: s,
+            range_mm: range,
+            nominal_radius_mm: radius.round(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

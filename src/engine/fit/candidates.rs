@@ -1,6 +1,6 @@
-//! Stage 2, candidates: hole cells form connected components; a port is one
-//! bounded by wall in the bins left and right, of a width that matches its
-//! height and, given a nominal radius, of a height that fits it.
+//! Stage 2, candidates: hole cells form connected components; a candidate
+//! port is one inside the port window, of a width that matches its height
+//! and, given a nominal radius, of a height that fits it.
 
 use super::super::transform::wrap180;
 use super::super::{LocateConfig, NotFound};
@@ -16,6 +16,60 @@ pub(super) struct Component {
     /// centre bin and half-span in degrees, measured around the centre
     pub(super) center_deg: f64,
     pub(super) half_span_deg: f64,
+}
+
+impl Component {
+    fn from_cells(cells: Vec<(usize, usize)>) -> Component {
+        let row_lo = cells.iter().map(|c| c.0).min().unwrap_or(0);
+        let row_hi = cells.iter().map(|c| c.0).max().unwrap_or(0);
+        // circular mean of the bins, then the span around it
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for &(_, cb) in &cells {
+            let t = (cb as f64 + 0.5).to_radians();
+            sx += t.cos();
+            sy += t.sin();
+        }
+        let center = sy.atan2(sx).to_degrees().rem_euclid(360.0);
+        let half = cells
+            .iter()
+            .map(|&(_, cb)| wrap180(cb as f64 + 0.5 - center).abs() + 0.5)
+            .fold(0.0, f64::max);
+        Component {
+            cells,
+            row_lo,
+            row_hi,
+            center_deg: center,
+            half_span_deg: half,
+        }
+    }
+}
+
+/// Components stacked over the same bins with at most `max_gap` rows
+/// between them are one hole: at long range a port spans two or three bins,
+/// and a row whose samples straddle its edge breaks it into strips.
+pub(super) fn merge_stacked(mut comps: Vec<Component>, max_gap: usize) -> Vec<Component> {
+    loop {
+        let mut merged = false;
+        'pairs: for i in 0..comps.len() {
+            for j in i + 1..comps.len() {
+                let (a, b) = (&comps[i], &comps[j]);
+                let overlap = wrap180(a.center_deg - b.center_deg).abs()
+                    < a.half_span_deg.min(b.half_span_deg);
+                let gap_ok = b.row_lo <= a.row_hi + max_gap + 1 && a.row_lo <= b.row_hi + max_gap + 1;
+                if overlap && gap_ok {
+                    let b = comps.swap_remove(j);
+                    let mut cells = std::mem::take(&mut comps[i].cells);
+                    cells.extend(b.cells);
+                    comps[i] = Component::from_cells(cells);
+                    merged = true;
+                    break 'pairs;
+                }
+            }
+        }
+        if !merged {
+            return comps;
+        }
+    }
 }
 
 pub(super) fn components(g: &Grid) -> Vec<Component> {
@@ -46,27 +100,7 @@ pub(super) fn components(g: &Grid) -> Vec<Component> {
                     }
                 }
             }
-            let row_lo = cells.iter().map(|c| c.0).min().unwrap();
-            let row_hi = cells.iter().map(|c| c.0).max().unwrap();
-            // circular mean of the bins, then the span around it
-            let (mut sx, mut sy) = (0.0, 0.0);
-            for &(_, cb) in &cells {
-                let t = (cb as f64 + 0.5).to_radians();
-                sx += t.cos();
-                sy += t.sin();
-            }
-            let center = sy.atan2(sx).to_degrees().rem_euclid(360.0);
-            let half = cells
-                .iter()
-                .map(|&(_, cb)| wrap180(cb as f64 + 0.5 - center).abs() + 0.5)
-                .fold(0.0, f64::max);
-            out.push(Component {
-                cells,
-                row_lo,
-                row_hi,
-                center_deg: center,
-                half_span_deg: half,
-            });
+            out.push(Component::from_cells(cells));
         }
     }
     out
@@ -118,10 +152,9 @@ pub(super) fn screen(
         if n_rows < p.min_layers || comp.cells.len() < 4 {
             continue; // specks: stray dropouts
         }
-        if comp.row_lo == 0 || comp.row_hi + 1 == rows.len() {
-            reason.note(NotFound::OutsideScannedHeights);
-            continue;
-        }
+        // A component reaching the lowest or highest layer is analysed all
+        // the same: whether the port lies outside the scanned heights is
+        // judged on its fitted circle (circle.rs), not on hole cells.
         if let Some((lo, hi)) = cfg.window_deg {
             let a = comp.center_deg - comp.half_span_deg;
             let b = comp.center_deg + comp.half_span_deg;
@@ -185,6 +218,20 @@ mod tests {
     }
 
     #[test]
+    fn strips_of_one_port_are_merged() {
+        // rows 3-4 and 7-9 over bins 10-12, a gap of two rows: one hole
+        let g = grid(12, |r, b| ((3..=4).contains(&r) || (7..=9).contains(&r)) && (10..=12).contains(&b));
+        assert_eq!(components(&g).len(), 2);
+        let m = merge_stacked(components(&g), 2);
+        assert_eq!(m.len(), 1);
+        assert_eq!((m[0].row_lo, m[0].row_hi, m[0].cells.len()), (3, 9, 15));
+        // a gap of three rows, or other bins, is another hole
+        assert_eq!(merge_stacked(components(&g), 1).len(), 2);
+        let g = grid(12, |r, b| (r <= 3 && (10..=12).contains(&b)) || (r >= 6 && (20..=22).contains(&b)));
+        assert_eq!(merge_stacked(components(&g), 2).len(), 2);
+    }
+
+    #[test]
     fn screening_keeps_a_port_and_says_why_not() {
         let rows: Vec<(f64, Vec<usize>)> = (0..30).map(|k| (k as f64 * 2.0, vec![k])).collect();
         // a 20 mm port at 300 mm: ±3.8°, 20 rows of 2 mm
@@ -195,11 +242,10 @@ mod tests {
         };
         let mut why = Reasons::default();
         assert_eq!(screen(components(&g), &g, &rows, &cfg, &mut why).len(), 1);
-        // touching the lowest layer: outside the scanned heights
+        // touching the lowest layer: still a candidate (its circle decides)
         let g = grid(30, |r, b| r <= 19 && (176..=183).contains(&b));
         let mut why = Reasons::default();
-        assert!(screen(components(&g), &g, &rows, &cfg, &mut why).is_empty());
-        assert_eq!(why.into_reason(), NotFound::OutsideScannedHeights);
+        assert_eq!(screen(components(&g), &g, &rows, &cfg, &mut why).len(), 1);
         // a slot much wider than high is no port
         let g = grid(30, |r, b| (10..=13).contains(&r) && (150..=210).contains(&b));
         let mut why = Reasons::default();

@@ -44,8 +44,7 @@ pub(super) fn to_location(
     let normal = -(rot * u);
 
     // The fit's own covariance in the (t, u, z) wall frame, then in S.
-    let k = cfg.fit.fit_covariance_scale;
-    let cov_fit = f.circle.cov.map(|row| row.map(|v| v * k));
+    let cov_fit = f.circle.cov;
     let mut cw = Matrix3::zeros();
     cw[(0, 0)] = cov_fit[0][0];
     cw[(2, 2)] = cov_fit[1][1];

@@ -164,6 +164,9 @@ pub(super) fn edge_points(
             right: best_split(&right, false),
         });
     }
+    // the beam's footprint at the wall: the edge lies somewhere within it
+    let footprint = wall.dist * (p.beam_divergence_deg.to_radians() / 2.0).tan()
+        * p.footprint_sigma_fraction;
     let mut points = Vec::new();
     let mut rows_with_edges = 0;
     for e in &edges {
@@ -172,8 +175,8 @@ pub(super) fn edge_points(
             points.push(FitPoint {
                 x: s,
                 y: e.z,
-                sx: sd.max(p.min_edge_sigma_mm),
-                sy: p.layer_z_sigma_mm,
+                sx: sd.max(p.min_edge_sigma_mm).hypot(footprint),
+                sy: p.layer_z_sigma_mm.hypot(footprint),
             });
             any = true;
         }

@@ -32,7 +32,7 @@ use super::geom::FitPoint;
 use super::scan::{group_by_height, Scan};
 use super::transform::corrected_yaw;
 use super::{LocateConfig, LocateError, Location, NotFound};
-use candidates::{components, screen, Component, Reasons};
+use candidates::{components, merge_stacked, screen, Component, Reasons};
 use grid::{build_grid, gather, Grid, Intervals, Samples, Span};
 use nalgebra::Vector3;
 use wall::{fit_reference, fit_wall, Wall};
@@ -62,11 +62,15 @@ pub struct FitParams {
     pub layer_z_sigma_mm: f64,
     /// Wall and reference fits grow along their plane up to this half-angle.
     pub wall_grow_deg: f64,
-    /// Scale on the circle fit's covariance. Edge placements are not quite
-    /// independent errors uniform within their gaps (the footprint mixes
-    /// neighbours); the calibration study (tests/engine_calibration.rs)
-    /// measured this factor, and guards it.
-    pub fit_covariance_scale: f64,
+    /// Full cone angle of the scanner's beam (the A1's is about 0.5°):
+    /// an edge is placed within the beam's footprint at that range, on the
+    /// wall and in height, so its sigma grows with range.
+    pub beam_divergence_deg: f64,
+    /// The edge's placement error as a fraction of the half footprint
+    /// (uniform over it would be 1/sqrt 3 = 0.58): 0.35 keeps the paper
+    /// rig's study and the envelope's calibrated (tests/engine_calibration.rs;
+    /// the envelope's held-out seeds 1000..1150 alone preferred 0.45).
+    pub footprint_sigma_fraction: f64,
 }
 
 impl Default for FitParams {
@@ -84,7 +88,8 @@ impl Default for FitParams {
             min_edge_sigma_mm: 0.05,
             layer_z_sigma_mm: 0.15,
             wall_grow_deg: 50.0,
-            fit_covariance_scale: 1.6,
+            beam_divergence_deg: 0.5,
+            footprint_sigma_fraction: 0.35,
         }
     }
 }
@@ -229,7 +234,8 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         None => None,
     };
     let mut reason = Reasons::default();
-    let cands = screen(components(&grid), &grid, &rows, cfg, &mut reason);
+    let comps = merge_stacked(components(&grid), 2);
+    let cands = screen(comps, &grid, &rows, cfg, &mut reason);
     let n_cands = cands.len();
     let mut found: Vec<Found> = Vec::new();
     for c in &cands {

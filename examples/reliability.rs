@@ -1,0 +1,98 @@
+//! The envelope study and its reliability diagram.
+//!
+//! `cargo run --example reliability -- [FIRST_SEED] [COUNT] [--svg docs/reliability.svg]`
+//! locates COUNT envelope scenes (default: seeds 0..300, the asserted study
+//! of tests/engine_calibration.rs), prints the tables per range band, and
+//! with `--svg` draws confidence against hit rate per bin, with the counts,
+//! for the tolerances 0.5, 1 and 2 mm.
+
+use portloc::engine::metrics::ReliabilityBin;
+use portloc::engine::study::{self, TOLERANCES_MM};
+
+fn svg(tables: &[(Vec<ReliabilityBin>, f64)], n_scenes: usize) -> String {
+    let (w, h, m) = (560.0, 560.0, 60.0);
+    let side = w - 2.0 * m;
+    let x = |c: f64| m + c * side;
+    let y = |c: f64| h - m - c * side;
+    let colours = ["#1b6ca8", "#d1495b", "#2e8540"];
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" viewBox=\"0 0 {w} {h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"{w}\" height=\"{h}\" fill=\"white\"/>\n\
+         <text x=\"{}\" y=\"24\" text-anchor=\"middle\" font-size=\"15\">Reliability over {n_scenes} envelope scenes (5 bins)</text>\n\
+         <line x1=\"{}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"#999\" stroke-dasharray=\"4 4\"/>\n\
+         <rect x=\"{m}\" y=\"{m}\" width=\"{side}\" height=\"{side}\" fill=\"none\" stroke=\"black\"/>\n",
+        w / 2.0,
+        x(0.0),
+        y(0.0),
+        x(1.0),
+        y(1.0)
+    );
+    for k in 0..=5 {
+        let v = k as f64 / 5.0;
+        s += &format!(
+            "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{v:.1}</text>\n<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{v:.1}</text>\n",
+            x(v),
+            h - m + 18.0,
+            m - 6.0,
+            y(v) + 4.0
+        );
+    }
+    s += &format!(
+        "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">mean confidence in the bin</text>\n\
+         <text x=\"16\" y=\"{}\" text-anchor=\"middle\" transform=\"rotate(-90 16 {})\">hit rate (error within tolerance)</text>\n",
+        w / 2.0,
+        h - 20.0,
+        h / 2.0,
+        h / 2.0
+    );
+    for (t, (table, ece)) in tables.iter().enumerate() {
+        let c = colours[t];
+        let pts: Vec<&ReliabilityBin> = table.iter().filter(|b| b.n > 0).collect();
+        let path: Vec<String> = pts
+            .iter()
+            .map(|b| format!("{:.1},{:.1}", x(b.mean_confidence), y(b.hit_rate)))
+            .collect();
+        s += &format!(
+            "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"1.5\"/>\n",
+            path.join(" ")
+        );
+        for b in pts {
+            let r = 3.0 + (b.n as f64).sqrt() * 0.6;
+            s += &format!(
+                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"{r:.1}\" fill=\"{c}\" fill-opacity=\"0.5\"/>\n\
+                 <text x=\"{:.1}\" y=\"{:.1}\" fill=\"{c}\">n={}</text>\n",
+                x(b.mean_confidence),
+                y(b.hit_rate),
+                x(b.mean_confidence) + r + 2.0,
+                y(b.hit_rate) - 4.0 - 12.0 * t as f64,
+                b.n
+            );
+        }
+        s += &format!(
+            "<text x=\"{}\" y=\"{}\" fill=\"{c}\">tolerance {} mm: ECE {ece:.3}</text>\n",
+            m + 10.0,
+            m + 18.0 + 16.0 * t as f64,
+            TOLERANCES_MM[t]
+        );
+    }
+    s + "</svg>\n"
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let svg_out = args
+        .iter()
+        .position(|a| a == "--svg")
+        .and_then(|i| args.get(i + 1).cloned());
+    let nums: Vec<u64> = args.iter().filter_map(|a| a.parse().ok()).collect();
+    let first = nums.first().copied().unwrap_or(0);
+    let count = nums.get(1).copied().unwrap_or(300);
+    let records = study::run(first..first + count);
+    print!("{}", study::report(&records));
+    if let Some(path) = svg_out {
+        let all: Vec<&study::Record> = records.iter().collect();
+        let s = study::summary(&all);
+        std::fs::write(&path, svg(&s.reliability, records.len())).expect("write the SVG");
+        println!("wrote {path}");
+    }
+}
