@@ -152,9 +152,15 @@ pub(super) fn screen(
         if n_rows < p.min_layers || comp.cells.len() < 4 {
             continue; // specks: stray dropouts
         }
-        // A component reaching the lowest or highest layer is analysed all
-        // the same: whether the port lies outside the scanned heights is
-        // judged on its fitted circle (circle.rs), not on hole cells.
+        // A component reaching the lowest or the highest layer is analysed
+        // all the same: whether the port lies outside the scanned heights is
+        // judged on its fitted circle (circle.rs), not on hole cells. One
+        // reaching both has no wall seen above or below it: a slot, a gap
+        // (a doorway in a real room stacked as layers), never a port.
+        if comp.row_lo == 0 && comp.row_hi + 1 == rows.len() {
+            reason.note(NotFound::OutsideScannedHeights);
+            continue;
+        }
         if let Some((lo, hi)) = cfg.window_deg {
             let a = comp.center_deg - comp.half_span_deg;
             let b = comp.center_deg + comp.half_span_deg;
@@ -246,6 +252,11 @@ mod tests {
         let g = grid(30, |r, b| r <= 19 && (176..=183).contains(&b));
         let mut why = Reasons::default();
         assert_eq!(screen(components(&g), &g, &rows, &cfg, &mut why).len(), 1);
+        // through every layer: no wall above or below, a slot
+        let g = grid(12, |_, b| (176..=183).contains(&b));
+        let mut why = Reasons::default();
+        assert!(screen(components(&g), &g, &rows[..12], &cfg, &mut why).is_empty());
+        assert_eq!(why.into_reason(), NotFound::OutsideScannedHeights);
         // a slot much wider than high is no port
         let g = grid(30, |r, b| (10..=13).contains(&r) && (150..=210).contains(&b));
         let mut why = Reasons::default();

@@ -72,18 +72,13 @@ pub(super) fn fit_port_circle(
             c.r
         )));
     }
-    // Outside the scanned heights: the fitted circle's bottom (cy - r) or top
-    // (cy + r) beyond the lowest or highest layer by more than its own
-    // uncertainty (2 sigma) and half a layer step. Which rows show hole
-    // samples does not decide it: at long range a beam's footprint makes
-    // the rows next to the port look holed, or a small port's top row empty.
+    // Outside the scanned heights, judged on the fitted circle: its bottom
+    // (cy - r) and top (cy + r) must lie within the lowest and highest
+    // layer. Which rows show hole samples does not decide it: at long range
+    // a beam's footprint makes the rows next to the port look holed, or a
+    // small port's top row empty.
     let (zmin, zmax) = (rows[0].0, rows[rows.len() - 1].0);
-    let step = (zmax - zmin) / (rows.len().max(2) - 1) as f64;
-    let cov = circle.cov;
-    let var_bottom = cov[1][1] + cov[2][2] - 2.0 * cov[1][2];
-    let var_top = cov[1][1] + cov[2][2] + 2.0 * cov[1][2];
-    let slack = |var: f64| 2.0 * var.max(0.0).sqrt() + 0.5 * step;
-    if zmin - (c.cy - c.r) > slack(var_bottom) || (c.cy + c.r) - zmax > slack(var_top) {
+    if c.cy - c.r < zmin || c.cy + c.r > zmax {
         return Err(NotFound::OutsideScannedHeights);
     }
     // Every layer through the circle's middle sees the hole: a "circle"
