@@ -701,13 +701,17 @@ fn point_sigma2(p: &FitPoint, c: &Circle) -> f64 {
     (ux * p.sx).powi(2) + (uy * p.sy).powi(2) + 1e-8
 }
 
+/// A Levenberg–Marquardt solve's circle, covariance of (cx, cy, r), chi²,
+/// iterations and whether it converged.
+type LmSolve = (Circle, [[f64; 3]; 3], f64, usize, bool);
+
 /// One Levenberg–Marquardt solve on the points where `use_pt` is true.
 fn lm(
     pts: &[FitPoint],
     use_pt: &[bool],
     start: Circle,
     cfg: &CircleFitConfig,
-) -> Result<(Circle, [[f64; 3]; 3], f64, usize, bool), CircleFitError> {
+) -> Result<LmSolve, CircleFitError> {
     let cost = |c: &Circle| -> f64 {
         let mut s = 0.0;
         for (p, &u) in pts.iter().zip(use_pt) {

@@ -311,6 +311,7 @@ fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
         }
     }
     if let Some(PosePrior::Calibrated { covariance, residual }) = &cfg.pose_prior {
+        let covariance: &nalgebra::Matrix6<f64> = covariance;
         let symmetric = (covariance - covariance.transpose()).abs().max()
             <= 1e-9 * covariance.abs().max().max(1e-300);
         let finite = covariance.iter().all(|v| v.is_finite());

@@ -107,7 +107,7 @@ pub enum PosePrior {
     /// A calibrated rig: the correction's 6×6 covariance over `p`, plus
     /// what remains of the pose sigmas (slide play, drift since then).
     Calibrated {
-        covariance: Matrix6<f64>,
+        covariance: Box<Matrix6<f64>>,
         residual: PoseSigmas,
     },
 }
@@ -323,7 +323,7 @@ pub fn propagate(
             // with a measured yaw the dyaw column of jp is zero: its rows drop out
             parts.push((
                 UncertaintySource::Calibration,
-                jp * covariance * jp.transpose(),
+                jp * **covariance * jp.transpose(),
             ));
             residual
         }
@@ -498,7 +498,7 @@ mod tests {
             position_sigma_mm: 0.1,
         };
         let prior = PosePrior::Calibrated {
-            covariance: cov,
+            covariance: Box::new(cov),
             residual,
         };
         let pose = RigPose {

@@ -74,7 +74,7 @@ fn normal_integral(a: f64, f: impl Fn(f64) -> f64) -> f64 {
 /// integrated by Gauss–Legendre over the range where the ball is reached,
 /// so flat or needle-like covariances are as exact as round ones.
 pub fn prob_within_ball(cov: &nalgebra::Matrix3<f64>, t: f64) -> f64 {
-    if !(t > 0.0) {
+    if t.is_nan() || t <= 0.0 {
         return 0.0;
     }
     let mut lam: Vec<f64> = cov

@@ -94,7 +94,7 @@ mod tests {
             0.0, -0.0, 180.0, -180.0, 359.999, -359.999, 360.0, -360.0, 720.5,
         ];
         cases.extend([-1e-20, 1e-20, 540.0, -540.0, 1e9 + 0.25, -1e9 - 0.25]);
-        cases.extend((0..2000).map(|k| (k as f64 - 1000.0) * 0.7071));
+        cases.extend((0..2000).map(|k| (k as f64 - 1000.0) * 0.7173));
         for a in cases {
             assert_eq!(wrap180(a).to_bits(), reference(a).to_bits(), "{a}");
         }

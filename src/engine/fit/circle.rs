@@ -66,7 +66,7 @@ pub(super) fn fit_port_circle(
             }
         }
     }
-    if !(c.r > 1.0) || c.r > 2000.0 {
+    if c.r.is_nan() || c.r <= 1.0 || c.r > 2000.0 {
         return Err(NotFound::NotAPort(format!(
             "implausible radius {:.1} mm",
             c.r

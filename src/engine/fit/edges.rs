@@ -46,7 +46,8 @@ pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64,
     let mut best = usize::MAX;
     let mut best_ks: Vec<usize> = Vec::new();
     let (mut wrong_before, mut wrong_after) = (0usize, total_after_wrong);
-    for k in 0..=n {
+    // split positions 0..=n: before pts[k], the last one after every point
+    for (k, p) in pts.iter().map(Some).chain(std::iter::once(None)).enumerate() {
         let cost = wrong_before + wrong_after;
         if cost < best {
             best = cost;
@@ -55,8 +56,8 @@ pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64,
         if cost == best {
             best_ks.push(k);
         }
-        if k < n {
-            if before_wrong(&pts[k]) {
+        if let Some(p) = p {
+            if before_wrong(p) {
                 wrong_before += 1;
             } else {
                 wrong_after -= 1;
