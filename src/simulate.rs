@@ -30,7 +30,7 @@ pub struct SceneOptions {
     pub tilt_dir_deg: Option<f64>,
     /// The scanner's true optical centre off its nominal one, in the
     /// scanner frame: dx,dy,dz (mm).
-    #[arg(long, value_delimiter = ',', num_args = 3, allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mount_offset_mm: Option<Vec<f64>>,
     /// Nothing behind the port: the beam returns nothing there.
