@@ -67,7 +67,7 @@ def toml_list(values):
     return "[" + ", ".join(json.dumps(v) for v in values) + "]"
 
 
-slugs = ["port-not-found", "invalid-json", "validation-failed", "not-found", "too-many-requests"]
+slugs = ["port-not-found", "invalid-json", "invalid-body", "validation-failed", "not-found", "too-many-requests"]
 dicts = {"capture_ids": [cap["id"]], "job_ids": [job["id"]], "slugs": slugs}
 ops = [
     (r"^/v1/captures/\{id\}", "path.id", "capture_ids"),

@@ -11,6 +11,7 @@ use utoipa::ToSchema;
 pub enum Kind {
     InvalidJson,
     InvalidCbor,
+    InvalidBody,
     InvalidCapture,
     InvalidParameter,
     UnsupportedMediaType,
@@ -32,9 +33,10 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 20] = [
+    pub const ALL: [Kind; 21] = [
         Kind::InvalidJson,
         Kind::InvalidCbor,
+        Kind::InvalidBody,
         Kind::InvalidCapture,
         Kind::InvalidParameter,
         Kind::UnsupportedMediaType,
@@ -59,6 +61,7 @@ impl Kind {
         match self {
             Kind::InvalidJson => "invalid-json",
             Kind::InvalidCbor => "invalid-cbor",
+            Kind::InvalidBody => "invalid-body",
             Kind::InvalidCapture => "invalid-capture",
             Kind::InvalidParameter => "invalid-parameter",
             Kind::UnsupportedMediaType => "unsupported-media-type",
@@ -88,6 +91,7 @@ impl Kind {
         match self {
             Kind::InvalidJson
             | Kind::InvalidCbor
+            | Kind::InvalidBody
             | Kind::InvalidCapture
             | Kind::InvalidParameter => 400,
             Kind::UnsupportedMediaType => 415,
@@ -110,8 +114,9 @@ impl Kind {
 
     pub fn title(self) -> &'static str {
         match self {
-            Kind::InvalidJson => "The body is not valid JSON for this request",
-            Kind::InvalidCbor => "The body is not valid CBOR for this request",
+            Kind::InvalidJson => "The body is not well-formed JSON",
+            Kind::InvalidCbor => "The body is not well-formed CBOR",
+            Kind::InvalidBody => "The body is well-formed, but a field is wrong, missing or unknown",
             Kind::InvalidCapture => "The capture text could not be parsed",
             Kind::InvalidParameter => "A query or path parameter could not be decoded",
             Kind::UnsupportedMediaType => "Unsupported content type",
@@ -135,8 +140,9 @@ impl Kind {
 
     pub fn describe(self) -> &'static str {
         match self {
-            Kind::InvalidJson => "The body could not be decoded: bad syntax, a wrong type, a missing or an unknown field. `pointer` names the field.",
-            Kind::InvalidCbor => "An application/cbor body could not be decoded: malformed CBOR (`detail` gives the byte offset), a wrong type, a missing or an unknown field (`pointer` names the field).",
+            Kind::InvalidJson => "The body is not well-formed JSON (RFC 8259): `detail` gives the line and column where it broke.",
+            Kind::InvalidCbor => "An application/cbor body is not well-formed CBOR (RFC 8949): cut short, a bad byte, invalid UTF-8; `detail` gives the byte offset.",
+            Kind::InvalidBody => "The document (JSON or CBOR) is well-formed but does not match the request schema: a value of the wrong type (an array where an object is expected, a string for a number), a required field missing, an unknown field, an integer out of range, an array of the wrong length or an unknown enum value. `pointer` names the field itself, a missing or unknown one too.",
             Kind::InvalidCapture => "A CSV, ultra_simple or rosbridge body has a malformed line: `line` and `column` name it.",
             Kind::InvalidParameter => "A query or path parameter has the wrong type, is unknown, repeated or missing. `parameter` names it and `pointer` is `/<name>`.",
             Kind::UnsupportedMediaType => "Send application/json (or application/cbor, or text/csv, where a route says so).",

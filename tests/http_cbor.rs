@@ -140,12 +140,14 @@ async fn cbor_gives_the_json_answer_and_its_failures_are_problems() {
     wrong["scan"]["layers"][2]["angle_deg"][7] = Value::String("north".into());
     let (s, _, v) = post(&app, "application/cbor", false, to_cbor(&wrong)).await;
     assert_eq!(s, 400, "{v}");
-    assert_eq!(v["type"], "/problems/invalid-cbor", "{v}");
+    // well-formed CBOR with a wrong field: the same problem as for JSON
+    assert_eq!(v["type"], "/problems/invalid-body", "{v}");
     assert_eq!(v["pointer"], "/scan/layers/2/angle_deg/7", "{v}");
     let mut unknown = jv.clone();
     unknown["tolerence_mm"] = 3.into();
     let (s, _, v) = post(&app, "application/cbor", false, to_cbor(&unknown)).await;
     assert_eq!(s, 400, "{v}");
+    assert_eq!(v["type"], "/problems/invalid-body", "{v}");
     assert_eq!(v["pointer"], "/tolerence_mm", "{v}");
 
     // NaN, which CBOR carries and JSON cannot: refused by validation

@@ -134,7 +134,7 @@ async fn bad_input_gets_a_problem_naming_the_field() {
             "infinite number",
             br#"{"tolerance_mm": 1e999}"#.to_vec(),
             400,
-            "invalid-json",
+            "invalid-body",
             Some("/tolerance_mm"),
         ),
         (
@@ -145,7 +145,7 @@ async fn bad_input_gets_a_problem_naming_the_field() {
                 serde_json::to_vec(&v).unwrap()
             },
             400,
-            "invalid-json",
+            "invalid-body",
             Some("/tolerence_mm"),
         ),
         (
@@ -156,7 +156,7 @@ async fn bad_input_gets_a_problem_naming_the_field() {
                 serde_json::to_vec(&v).unwrap()
             },
             400,
-            "invalid-json",
+            "invalid-body",
             Some("/scan/sensor/yaw"),
         ),
         (
@@ -167,7 +167,7 @@ async fn bad_input_gets_a_problem_naming_the_field() {
                 serde_json::to_vec(&v).unwrap()
             },
             400,
-            "invalid-json",
+            "invalid-body",
             Some("/scan/layers/0/z_mm"),
         ),
         (
@@ -263,7 +263,7 @@ async fn bad_input_gets_a_problem_naming_the_field() {
                 serde_json::to_vec(&v).unwrap()
             },
             400,
-            "invalid-json",
+            "invalid-body",
             Some("/method"),
         ),
         (

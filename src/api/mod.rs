@@ -3,14 +3,20 @@
 
 pub mod dto;
 pub mod jobs;
+pub mod strict;
+pub mod wording;
 
 use crate::engine::{self, LocateConfig, LocateError, Method, NotFound, Reference, ScanLimits};
 use crate::problem::{pointer, Kind, Problem};
 use dto::*;
 use std::time::Instant;
+use strict::Strict;
 
 /// Decodes JSON into `T`, turning serde's error into a problem that names
-/// the offending field with a JSON pointer.
+/// the offending field with a JSON pointer, in the client's words
+/// ([`wording`]). Decoding is [`Strict`]: an array where the spec says
+/// object is refused like any wrong type, and trailing characters after
+/// the document are malformed JSON.
 ///
 /// The body is decoded with plain serde_json first: tracking the path wraps
 /// every value (each of a scan's ~150k numbers) and costs about half as much
@@ -18,7 +24,7 @@ use std::time::Instant;
 /// for the pointer: the same problem as before, for the same bodies.
 pub fn decode_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    match T::deserialize(&mut de) {
+    match T::deserialize(Strict(&mut de)).and_then(|v| de.end().map(|()| v)) {
         Ok(v) => Ok(v),
         Err(_) => decode_json_tracked(bytes),
     }
@@ -27,51 +33,94 @@ pub fn decode_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Pr
 /// `decode_json` with the path tracked: the problem names the offending
 /// field with a JSON pointer.
 fn decode_json_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize(de).map_err(|e| {
-        let mut p = path_problem(Kind::InvalidJson, e.path(), e.inner().to_string());
-        if e.inner().is_eof() || e.inner().is_syntax() {
-            p.detail = format!("malformed JSON: {}", e.inner());
-        }
-        p
-    })?;
-    // trailing garbage
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let body_problem = |segs: Vec<String>, e: &serde_json::Error| {
+        let malformed = e.is_syntax() || e.is_eof();
+        body_problem(BodyFormat::Json, segs, &json_message(e), malformed)
+    };
+    let value = serde_path_to_error::deserialize(Strict(&mut de))
+        .map_err(|e| body_problem(path_segments(e.path()), e.inner()))?;
+    de.end().map_err(|e| body_problem(Vec::new(), &e))?;
     Ok(value)
 }
 
-/// A problem of `kind` at the pointer of a serde path; for an unknown
-/// field the pointer names the field itself.
-fn path_problem(kind: Kind, path: &serde_path_to_error::Path, msg: String) -> Problem {
-    let mut segs: Vec<String> = path
-        .iter()
+/// serde_json's message without the " at line L column C" it appends to a
+/// data error (the pointer says where); a syntax error keeps its position.
+fn json_message(e: &serde_json::Error) -> String {
+    let msg = e.to_string();
+    if e.is_syntax() || e.is_eof() {
+        return msg;
+    }
+    match msg.rfind(" at line ") {
+        Some(i) if e.line() > 0 => msg[..i].to_string(),
+        _ => msg,
+    }
+}
+
+/// The segments of a serde path, for a JSON pointer.
+fn path_segments(path: &serde_path_to_error::Path) -> Vec<String> {
+    path.iter()
         .filter_map(|s| match s {
             serde_path_to_error::Segment::Seq { index } => Some(index.to_string()),
             serde_path_to_error::Segment::Map { key } => Some(key.clone()),
             serde_path_to_error::Segment::Enum { variant } => Some(variant.clone()),
             serde_path_to_error::Segment::Unknown => None,
         })
-        .collect();
-    // "unknown field `tolerence_mm`, expected ...": point at the field itself
-    if let Some(rest) = msg.strip_prefix("unknown field `") {
-        if let Some(name) = rest.split('`').next() {
-            if segs.last().map(String::as_str) != Some(name) {
-                segs.push(name.to_string());
-            }
+        .collect()
+}
+
+/// The problem for a body that could not be decoded: malformed JSON or
+/// CBOR (`invalid-json`, `invalid-cbor`), or a well-formed document with a
+/// wrong, missing or unknown field (`invalid-body`), worded for the client,
+/// pointing at the field itself (a missing or unknown field too).
+fn body_problem(format: BodyFormat, mut segs: Vec<String>, msg: &str, malformed: bool) -> Problem {
+    let field = segs
+        .iter()
+        .rev()
+        .find(|s| s.parse::<usize>().is_err())
+        .cloned();
+    let w = wording::word(msg, field.as_deref(), malformed);
+    if let Some(f) = &w.field {
+        if segs.last() != Some(f) {
+            segs.push(f.clone());
         }
     }
     let segs_ref: Vec<&str> = segs.iter().map(|s| s.as_str()).collect();
-    Problem::at(kind, pointer(&segs_ref), msg)
+    let ptr = pointer(&segs_ref);
+    let (kind, detail, field_detail) = match (w.mistake, format) {
+        (wording::Mistake::Malformed, BodyFormat::Json) => (
+            Kind::InvalidJson,
+            format!("malformed JSON: {}", w.detail),
+            w.field_detail,
+        ),
+        (wording::Mistake::Malformed, BodyFormat::Cbor) => (
+            Kind::InvalidCbor,
+            format!("malformed CBOR: {}", w.detail),
+            w.field_detail,
+        ),
+        _ => (Kind::InvalidBody, w.detail, w.field_detail),
+    };
+    if ptr.is_empty() && kind != Kind::InvalidBody {
+        return Problem::new(kind, detail);
+    }
+    let mut p = Problem::at(kind, ptr.clone(), detail.clone());
+    if ptr.is_empty() {
+        p.detail = format!("the body: {detail}");
+    }
+    p.errors[0].detail = field_detail;
+    p
 }
 
 /// Decodes an `application/cbor` body into `T`, the same DTOs as JSON:
 /// floats of any width (half, single, double) and integers where a number
 /// is expected. minicbor-serde, which decodes the paper capture several
 /// times faster than serde_json its JSON (ciborium is slower than JSON:
-/// see benches/engine.rs). A failure is a 400 `invalid-cbor`, decoded again
-/// with the path tracked for a JSON pointer (malformed CBOR: where it broke).
+/// see benches/engine.rs). Malformed CBOR is a 400 `invalid-cbor`, a wrong
+/// field a 400 `invalid-body` as for JSON; a failure is decoded again with
+/// the path tracked for a JSON pointer (malformed CBOR: where it broke).
 pub fn decode_cbor<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
     let mut de = minicbor_serde::Deserializer::new(bytes);
-    match T::deserialize(&mut de) {
+    match T::deserialize(Strict(&mut de)) {
         Ok(v) if de.decoder().position() == bytes.len() => Ok(v),
         Ok(_) => Err(Problem::new(
             Kind::InvalidCbor,
@@ -114,12 +163,15 @@ pub fn decode_stored<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, 
 
 fn decode_cbor_tracked<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, Problem> {
     let mut de = minicbor_serde::Deserializer::new(bytes);
-    match serde_path_to_error::deserialize::<_, T>(&mut de) {
+    match serde_path_to_error::deserialize::<_, T>(Strict(&mut de)) {
         Ok(v) => Ok(v),
-        Err(e) => Err(path_problem(
-            Kind::InvalidCbor,
-            e.path(),
-            format!("malformed CBOR or a wrong type: {}", e.inner()),
+        // whatever the wording does not recognise as a field's mistake is
+        // the encoding's: end of input, a bad byte, invalid UTF-8
+        Err(e) => Err(body_problem(
+            BodyFormat::Cbor,
+            path_segments(e.path()),
+            &e.inner().to_string(),
+            true,
         )),
     }
 }
@@ -302,8 +354,17 @@ pub fn locate_inline(
     body: &[u8],
     limits: ScanLimits,
 ) -> Result<(LocateRequest, Option<LocateResponse>), Problem> {
+    locate_inline_as(BodyFormat::Json, body, limits)
+}
+
+/// [`locate_inline`] for a body in `format` (JSON or CBOR).
+pub fn locate_inline_as(
+    format: BodyFormat,
+    body: &[u8],
+    limits: ScanLimits,
+) -> Result<(LocateRequest, Option<LocateResponse>), Problem> {
     let t = Instant::now();
-    let mut req: LocateRequest = decode_json(body)?;
+    let mut req: LocateRequest = decode(format, body)?;
     let decode_us = t.elapsed().as_micros() as u64;
     check_source(&req)?;
     let Some(scan_dto) = req.scan.take() else {
