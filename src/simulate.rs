@@ -8,39 +8,44 @@ use serde::{Deserialize, Serialize};
 /// What a scene variation changes from the paper rig.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, clap::Args)]
 pub struct SceneOptions {
-    /// Base position: front, y-50 or y+50.
+    /// Base position of the paper's rig: front, y-50 or y+50.
     #[arg(long, default_value = "front")]
     pub position: String,
+    /// Port radius (mm; default 20).
     #[arg(long)]
     pub radius_mm: Option<f64>,
-    /// Distance from the scanner to the wall (mm); the paper's is 305.
+    /// Distance from the scanner to the wall (mm; default 305, the paper's).
     #[arg(long)]
     pub wall_distance_mm: Option<f64>,
+    /// The scanner's true yaw minus the yaw the request declares (degrees; default 2.5).
     #[arg(long)]
     pub yaw_error_deg: Option<f64>,
-    /// Unknown tilt of the scan plane about world x (degrees).
+    /// Unknown tilt of the scan plane about world x (degrees; default 0).
     #[arg(long)]
     pub tilt_deg: Option<f64>,
     /// Nothing behind the port: the beam returns nothing there.
     #[arg(long)]
     pub no_behind: bool,
+    /// Rotations recorded at each height (default 5).
     #[arg(long)]
     pub rotations: Option<usize>,
-    /// Samples per rotation (about; the A1's is about 360): for the scaling benchmark.
+    /// Samples per rotation (about; default the A1's, about 360): for the scaling benchmark.
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub samples_per_rotation: Option<usize>,
+    /// Slide step between heights (mm; default 2).
     #[arg(long)]
     pub layer_step_mm: Option<f64>,
-    /// Lowest and highest layer (mm); the paper's are 144 and 200.
+    /// Lowest layer (mm; default 144, the paper's).
     #[arg(long)]
     pub z_start_mm: Option<f64>,
+    /// Highest layer (mm; default 200, the paper's).
     #[arg(long)]
     pub z_end_mm: Option<f64>,
     /// A flat wall: no port at all.
     #[arg(long)]
     pub no_port: bool,
-    /// Port centre height (mm); the paper's is 170.
+    /// Port centre height (mm; default 170, the paper's).
     #[arg(long)]
     pub port_z_mm: Option<f64>,
     /// Side walls, a corner and a table edge around the port.
@@ -52,7 +57,7 @@ pub struct SceneOptions {
     /// Counter-clockwise scanner (ROS convention).
     #[arg(long)]
     pub ccw: bool,
-    /// The tilt sigma the request declares (degrees).
+    /// The tilt sigma the request declares (degrees; default: none, the service's 0.02).
     #[arg(long)]
     pub tilt_sigma_deg: Option<f64>,
 }
