@@ -39,44 +39,73 @@ fn message(line: &Value) -> &str {
     line["fields"]["message"].as_str().unwrap_or("")
 }
 
+/// `portloc serve` on a free port with a fresh data dir and `extra`
+/// flags, its stdout collected line by line, once `/healthz` answers.
+struct Served {
+    child: std::process::Child,
+    reader: std::thread::JoinHandle<Vec<String>>,
+    base: String,
+    client: reqwest::Client,
+    _dir: tempfile::TempDir,
+}
+
+impl Served {
+    async fn start(extra: &[&str]) -> Served {
+        let dir = tempfile::tempdir().unwrap();
+        let port = free_port();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_portloc"))
+            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .arg(dir.path())
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .env_remove("NO_COLOR")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let reader = std::thread::spawn(move || {
+            std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(Result::ok)
+                .collect::<Vec<String>>()
+        });
+        let base = format!("http://127.0.0.1:{port}");
+        let client = reqwest::Client::new();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while client
+            .get(format!("{base}/healthz"))
+            .send()
+            .await
+            .map(|r| r.status() != 200)
+            .unwrap_or(true)
+        {
+            assert!(Instant::now() < deadline, "the service did not come up");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        Served {
+            child,
+            reader,
+            base,
+            client,
+            _dir: dir,
+        }
+    }
+
+    /// Stops it gracefully (SIGTERM); its exit status and its stdout lines.
+    fn stop(mut self) -> (std::process::ExitStatus, Vec<String>) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let status = self.child.wait().unwrap();
+        (status, self.reader.join().unwrap())
+    }
+}
+
 #[tokio::test]
 async fn json_logs_carry_request_and_job_ids_and_never_a_scan() {
-    let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_portloc"))
-        .args([
-            "serve",
-            "--addr",
-            &format!("127.0.0.1:{port}"),
-            "--data-dir",
-        ])
-        .arg(dir.path())
-        .args(["--json-logs", "true"])
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stdout = child.stdout.take().unwrap();
-    let reader = std::thread::spawn(move || {
-        std::io::BufReader::new(stdout)
-            .lines()
-            .map_while(Result::ok)
-            .collect::<Vec<String>>()
-    });
-    let base = format!("http://127.0.0.1:{port}");
-    let client = reqwest::Client::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while client
-        .get(format!("{base}/healthz"))
-        .send()
-        .await
-        .map(|r| r.status() != 200)
-        .unwrap_or(true)
-    {
-        assert!(Instant::now() < deadline, "the service did not come up");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let served = Served::start(&["--json-logs", "true"]).await;
+    let (base, client) = (served.base.clone(), served.client.clone());
 
     // a locate, a refused locate and a job, each with a known request id
     let body = fixture("paper-front-s0");
@@ -132,12 +161,8 @@ async fn json_logs_carry_request_and_job_ids_and_never_a_scan() {
     }
     // let the last lines out, then stop it gracefully
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let _ = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
-    let status = child.wait().unwrap();
+    let (status, raw) = served.stop();
     assert!(status.success(), "{status}");
-    let raw = reader.join().unwrap();
     let text = raw.join("\n");
 
     // every line is JSON
@@ -232,4 +257,25 @@ async fn json_logs_carry_request_and_job_ids_and_never_a_scan() {
             "a line without a request or job id: {l}"
         );
     }
+}
+
+/// Text logs into a pipe or a file have no ANSI colour codes: colour is
+/// for a terminal only.
+#[tokio::test]
+async fn text_logs_into_a_pipe_have_no_colour_codes() {
+    let served = Served::start(&[]).await;
+    // a request: an access line with its span fields, which tracing colours on a terminal
+    let r = served
+        .client
+        .get(format!("{}/v1/nothing-here", served.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    let (status, lines) = served.stop();
+    assert!(status.success(), "{status}");
+    let text = lines.join("\n");
+    assert!(text.contains("portloc listening"), "{text}");
+    assert!(text.contains("/v1/nothing-here"), "{text}");
+    assert!(!text.contains('\u{1b}'), "ANSI escape codes in a pipe: {text:?}");
 }

@@ -10,8 +10,11 @@
 //! ```
 //!
 //! The input is one such object or several, concatenated or one per line
-//! (as a websocket log or `rostopic echo`-style dump saves them). Each
-//! message is one rotation. ROS (REP 103) measures angles counter-clockwise,
+//! (as a websocket log or `rostopic echo`-style dump saves them), or the
+//! bare `sensor_msgs/LaserScan` (the `msg` object alone, as
+//! `ros2 topic echo --json` and roslibpy give it; its error columns then
+//! have no `msg.` prefix): an object with `ranges` and neither `op` nor
+//! `msg`. Each message is one rotation. ROS (REP 103) measures angles counter-clockwise,
 //! in radians, from `angle_min` in steps of `angle_increment`, and ranges in
 //! metres; a range that is `null`, not finite, or outside
 //! `[range_min, range_max]` is no return.
@@ -85,37 +88,20 @@ fn message_to_rotation(
     let envelope = value.as_object().ok_or_else(|| {
         FormatError::line(n, format!("expected a JSON object, found {}", kind(value)))
     })?;
-    match envelope.get("op") {
-        Some(Value::String(op)) if op == "publish" => {}
-        Some(other) => {
-            return Err(FormatError::at(
-                n,
-                "op",
-                format!("must be \"publish\", found {other}"),
-            ))
-        }
-        None => return Err(FormatError::at(n, "op", "missing; expected \"publish\"")),
-    }
-    let msg = match envelope.get("msg") {
-        Some(Value::Object(msg)) => msg,
-        Some(other) => {
-            return Err(FormatError::at(
-                n,
-                "msg",
-                format!("must be an object, found {}", kind(other)),
-            ))
-        }
-        None => {
-            return Err(FormatError::at(
-                n,
-                "msg",
-                "missing; expected a sensor_msgs/LaserScan",
-            ))
-        }
+    // A bare sensor_msgs/LaserScan (`ros2 topic echo --json`, roslibpy):
+    // the message itself, without the rosbridge envelope. Its fields are
+    // then named without the `msg.` prefix.
+    let bare = !envelope.contains_key("op")
+        && !envelope.contains_key("msg")
+        && envelope.contains_key("ranges");
+    let (msg, prefix) = if bare {
+        (envelope, "")
+    } else {
+        (rosbridge_msg(n, envelope)?, "msg.")
     };
-
-    let angle_min = scalar(n, msg, "angle_min")?;
-    let angle_increment = scalar(n, msg, "angle_increment")?;
+    let col = |name: &str| format!("{prefix}{name}");
+    let angle_min = scalar(n, msg, prefix, "angle_min")?;
+    let angle_increment = scalar(n, msg, prefix, "angle_increment")?;
     for (name, v) in [
         ("angle_min", angle_min),
         ("angle_increment", angle_increment),
@@ -123,19 +109,19 @@ fn message_to_rotation(
         if !v.is_finite() {
             return Err(FormatError::at(
                 n,
-                format!("msg.{name}"),
+                col(name),
                 format!("must be a finite number, found {v}"),
             ));
         }
     }
-    let range_min = scalar(n, msg, "range_min")?;
-    let range_max = scalar(n, msg, "range_max")?;
+    let range_min = scalar(n, msg, prefix, "range_min")?;
+    let range_max = scalar(n, msg, prefix, "range_max")?;
     if range_min.is_nan() || range_max.is_nan() || range_min > range_max {
-        let field = if range_min.is_nan() {
-            "msg.range_min"
+        let field = col(if range_min.is_nan() {
+            "range_min"
         } else {
-            "msg.range_max"
-        };
+            "range_max"
+        });
         return Err(FormatError::at(
             n,
             field,
@@ -144,8 +130,8 @@ fn message_to_rotation(
     }
 
     let ranges =
-        array(n, msg, "ranges")?.ok_or_else(|| FormatError::at(n, "msg.ranges", "missing"))?;
-    let intensities = match array(n, msg, "intensities")? {
+        array(n, msg, prefix, "ranges")?.ok_or_else(|| FormatError::at(n, col("ranges"), "missing"))?;
+    let intensities = match array(n, msg, prefix, "intensities")? {
         Some(v) if !v.is_empty() => Some(v),
         _ => None,
     };
@@ -153,7 +139,7 @@ fn message_to_rotation(
         if intensities.len() != ranges.len() {
             return Err(FormatError::at(
                 n,
-                "msg.intensities",
+                col("intensities"),
                 format!(
                     "holds {} values but ranges holds {}",
                     intensities.len(),
@@ -169,7 +155,7 @@ fn message_to_rotation(
         let r = number(r).ok_or_else(|| {
             FormatError::at(
                 n,
-                format!("msg.ranges[{i}]"),
+                col(&format!("ranges[{i}]")),
                 format!("must be a number or null, found {}", kind(r)),
             )
         })?;
@@ -178,7 +164,7 @@ fn message_to_rotation(
         if !mm.is_finite() {
             return Err(FormatError::at(
                 n,
-                format!("msg.ranges[{i}]"),
+                col(&format!("ranges[{i}]")),
                 format!("{r} m is too far to represent"),
             ));
         }
@@ -186,7 +172,7 @@ fn message_to_rotation(
         if !ccw_deg.is_finite() {
             return Err(FormatError::at(
                 n,
-                "msg.angle_increment",
+                col("angle_increment"),
                 format!("the angle of sample {i} is not a finite number"),
             ));
         }
@@ -204,7 +190,7 @@ fn message_to_rotation(
                     number(v).map(intensity_to_quality).ok_or_else(|| {
                         FormatError::at(
                             n,
-                            format!("msg.intensities[{i}]"),
+                            col(&format!("intensities[{i}]")),
                             format!("must be a number or null, found {}", kind(v)),
                         )
                     })
@@ -219,6 +205,34 @@ fn message_to_rotation(
         distance_mm,
         quality,
     })
+}
+
+/// The `msg` of a rosbridge envelope (`op` must be `"publish"`).
+fn rosbridge_msg(n: usize, envelope: &Map<String, Value>) -> Result<&Map<String, Value>, FormatError> {
+    match envelope.get("op") {
+        Some(Value::String(op)) if op == "publish" => {}
+        Some(other) => {
+            return Err(FormatError::at(
+                n,
+                "op",
+                format!("must be \"publish\", found {other}"),
+            ))
+        }
+        None => return Err(FormatError::at(n, "op", "missing; expected \"publish\"")),
+    }
+    match envelope.get("msg") {
+        Some(Value::Object(msg)) => Ok(msg),
+        Some(other) => Err(FormatError::at(
+            n,
+            "msg",
+            format!("must be an object, found {}", kind(other)),
+        )),
+        None => Err(FormatError::at(
+            n,
+            "msg",
+            "missing; expected a sensor_msgs/LaserScan",
+        )),
+    }
 }
 
 /// A counter-clockwise angle in degrees as a capture angle in `[0, 360)`.
@@ -245,9 +259,14 @@ fn intensity_to_quality(v: f64) -> u16 {
     }
 }
 
-/// A required number field of `msg`.
-fn scalar(n: usize, msg: &Map<String, Value>, name: &str) -> Result<f64, FormatError> {
-    let field = || format!("msg.{name}");
+/// A required number field of `msg` (named `{prefix}{name}` in errors).
+fn scalar(
+    n: usize,
+    msg: &Map<String, Value>,
+    prefix: &str,
+    name: &str,
+) -> Result<f64, FormatError> {
+    let field = || format!("{prefix}{name}");
     let v = msg
         .get(name)
         .ok_or_else(|| FormatError::at(n, field(), "missing"))?;
@@ -259,6 +278,7 @@ fn scalar(n: usize, msg: &Map<String, Value>, name: &str) -> Result<f64, FormatE
 fn array<'a>(
     n: usize,
     msg: &'a Map<String, Value>,
+    prefix: &str,
     name: &str,
 ) -> Result<Option<&'a Vec<Value>>, FormatError> {
     match msg.get(name) {
@@ -266,7 +286,7 @@ fn array<'a>(
         Some(Value::Array(a)) => Ok(Some(a)),
         Some(other) => Err(FormatError::at(
             n,
-            format!("msg.{name}"),
+            format!("{prefix}{name}"),
             format!("must be an array, found {}", kind(other)),
         )),
     }
@@ -368,6 +388,38 @@ mod tests {
     }
 
     const MSG: &str = r#"{"op":"publish","topic":"/scan","msg":{"angle_min":0.0,"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[1.0,2.0]}}"#;
+
+    /// The `msg` objects of the fixture, without their envelopes.
+    fn bare_messages(text: &str) -> String {
+        serde_json::Deserializer::from_slice(&quote_bare_non_finite(text.as_bytes()))
+            .into_iter::<Value>()
+            .map(|v| v.unwrap()["msg"].to_string())
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+
+    #[test]
+    fn a_bare_laserscan_reads_as_its_rosbridge_message() {
+        let wrapped = parse_rosbridge(SCAN.as_bytes(), 320.0, AngleDirection::Cw).unwrap();
+        let bare = parse_rosbridge(bare_messages(SCAN).as_bytes(), 320.0, AngleDirection::Cw)
+            .unwrap();
+        assert_eq!(bare, wrapped);
+        // a mixed stream too, and bare errors name the field without `msg.`
+        let mixed = format!("{}\n{MSG}", bare_messages(MSG));
+        assert_eq!(
+            parse_rosbridge(mixed.as_bytes(), 0.0, AngleDirection::Cw)
+                .unwrap()
+                .len(),
+            2
+        );
+        let e = err(r#"{"angle_min":0.0,"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[1.0,"x"]}"#);
+        assert_eq!(e.column.as_deref(), Some("ranges[1]"), "{e}");
+        let e = err(r#"{"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[]}"#);
+        assert_eq!(e.column.as_deref(), Some("angle_min"), "{e}");
+        // no ranges and no envelope: still the envelope's error
+        let e = err(r#"{"angle_min":0.0}"#);
+        assert_eq!(e.column.as_deref(), Some("op"), "{e}");
+    }
 
     #[test]
     fn fixture_converts_units_and_direction() {

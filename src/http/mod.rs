@@ -323,6 +323,11 @@ async fn metrics_mw(req: Request, next: Next) -> Response {
     resp
 }
 
+/// Prometheus metrics.
+///
+/// The text exposition of every counter and histogram: requests and latency
+/// per route, method and status, locate outcomes and confidence, the job
+/// queue and workers. Off (404) when `[http] metrics = false`.
 #[utoipa::path(get, path = "/metrics", tag = "ops", responses((status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]
 async fn metrics_handler(State(state): State<AppState>) -> Response {
     if !state.config.http.metrics {
@@ -397,6 +402,33 @@ async fn problem_instance_mw(req: Request, next: Next) -> Response {
     }
 }
 
+/// Gives a redirect a body that names where it leads: `curl /docs` (the
+/// Swagger UI's 303 to `/docs/`) then prints the new location instead of
+/// nothing.
+async fn redirect_body_mw(req: Request, next: Next) -> Response {
+    let resp = next.run(req).await;
+    let location = resp
+        .headers()
+        .get(header::LOCATION)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    match location {
+        Some(loc) if resp.status().is_redirection() => {
+            let (mut parts, _) = resp.into_parts();
+            parts.headers.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/plain; charset=utf-8"),
+            );
+            parts.headers.remove(header::CONTENT_LENGTH);
+            let body = format!(
+                "Swagger UI is at {loc} (this address redirects there; curl -L follows).\n"
+            );
+            Response::from_parts(parts, axum::body::Body::from(body))
+        }
+        _ => resp,
+    }
+}
+
 pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/v1/locate", post(locate::locate))
@@ -440,7 +472,7 @@ pub fn router(state: AppState) -> Router {
         let docs: Router = utoipa_swagger_ui::SwaggerUi::new("/docs")
             .url("/docs/openapi.json", openapi::ApiDoc::openapi())
             .into();
-        app = app.merge(docs);
+        app = app.merge(docs.layer(middleware::from_fn(redirect_body_mw)));
     }
     app = app.layer(middleware::from_fn_with_state(state.clone(), auth_mw));
     if !state.config.cors_origins.is_empty() {
@@ -497,11 +529,19 @@ pub fn router(state: AppState) -> Router {
         .layer(SetRequestIdLayer::x_request_id(MakeId))
 }
 
+/// Liveness.
+///
+/// `ok` while the process serves requests, whatever the storage.
 #[utoipa::path(get, path = "/healthz", tag = "ops", security(()), responses((status = 200, description = "The process is alive", body = String)))]
 async fn healthz() -> &'static str {
     "ok"
 }
 
+/// Readiness.
+///
+/// 200 when the storage answers and the workers run; 503 (a
+/// storage-unavailable problem with the same members) when it does not.
+/// Inline locates work either way.
 #[utoipa::path(get, path = "/readyz", tag = "ops", security(()), responses(
     (status = 200, description = "Ready: storage and workers up", body = crate::api::dto::Readiness),
     (status = 503, description = "Not ready: a storage-unavailable problem with `Retry-After`; its extra members `state` (`degraded`), `storage`, `workers` and `locate` are those of the ready answer. Locate with an inline scan still works", body = crate::problem::Problem, content_type = "application/problem+json",
@@ -589,6 +629,10 @@ pub struct Info {
     pub limits: InfoLimits,
 }
 
+/// Version, build, storage and limits.
+///
+/// The service's name, version and build (debug or release), the storage
+/// backend, the configured limits and what the console needs to know.
 #[utoipa::path(get, path = "/v1/info", tag = "ops", responses((status = 200, description = "Version, build, storage and limits", body = Info)))]
 async fn info(State(state): State<AppState>) -> Json<Info> {
     let l = &state.config.limits;
@@ -619,6 +663,10 @@ async fn info(State(state): State<AppState>) -> Json<Info> {
     })
 }
 
+/// What a problem type means.
+///
+/// Every problem's `type` is `/problems/<slug>`; this describes it: title,
+/// HTTP status and when it happens.
 #[utoipa::path(get, path = "/problems/{slug}", tag = "ops", security(()), params(("slug" = String, Path, description = "A problem type's slug")),
     responses((status = 200, description = "What a problem type means", body = crate::api::dto::ProblemTypeDoc),
               (status = 404, description = "No such problem type", body = Problem, content_type = "application/problem+json")))]
@@ -639,6 +687,10 @@ async fn problem_doc(extract::ProblemPath(slug): extract::ProblemPath<String>) -
     }
 }
 
+/// This OpenAPI document.
+///
+/// The OpenAPI 3.1 document the clients are generated from (committed as
+/// `openapi/openapi.json`).
 #[utoipa::path(get, path = "/openapi.json", tag = "ops", responses((status = 200, description = "This OpenAPI document", body = Object)))]
 async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
     Json(openapi::ApiDoc::openapi())

@@ -15,16 +15,75 @@ use utoipa::OpenApi;
     paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::results::job_plot, super::results::list_results, super::results::get_result, super::results::result_plot, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
-        Point3, EdgePointDto, PaperOptionsDto, ScreeningDto, YawLayerDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto, LocateOptions,
+        Point3, EdgePointDto, PaperOptionsDto, ScreeningDto, YawLayerDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto,
         Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, JobAccepted,
         JobStatusDto, PositionStatusDto, JobErrorDto, JobPositionOut, FusedDto, PositionErrorDto, JobMetricsDto, CallbackStatusDto, CallbackDto, JobOut, JobList,
         ResultSourceDto, ResultOutcomeDto, ResultMetaDto, ResultList, ResultResponseDto, ResultPositionDto, ResultRequestDto, ResultOut,
         ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto, Readiness, ProblemTypeDoc, RosbridgeOpDto, LaserScanDto, RosbridgeMessageDto
     )),
-    modifiers(&SecurityAddon, &CommonResponses),
+    servers((url = "http://127.0.0.1:8080", description = "The default address of `portloc serve` (--addr, PORTLOC_ADDR)")),
+    modifiers(&SecurityAddon, &CommonResponses, &BareLaserScan, &CsvPoseParams),
     tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "results", description = "Every locate, kept, plotted"), (name = "ops", description = "Health, readiness, info, docs"))
 )]
 pub struct ApiDoc;
+
+/// `POST /v1/captures/{id}/layers` takes, as JSON, rosbridge messages or
+/// bare `sensor_msgs/LaserScan` messages (the `msg` without its envelope).
+struct BareLaserScan;
+
+impl utoipa::Modify for BareLaserScan {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::schema::OneOfBuilder;
+        let body = api
+            .paths
+            .paths
+            .get_mut("/v1/captures/{id}/layers")
+            .and_then(|item| item.post.as_mut())
+            .and_then(|op| op.request_body.as_mut());
+        let Some(content) = body.and_then(|b| b.content.get_mut("application/json")) else {
+            return;
+        };
+        content.schema = Some(
+            OneOfBuilder::new()
+                .item(Ref::from_schema_name("RosbridgeMessageDto"))
+                .item(Ref::from_schema_name("LaserScanDto"))
+                .description(Some("One or more messages, concatenated or one per line (one rotation each): rosbridge `publish` envelopes, or bare `sensor_msgs/LaserScan` messages (`ros2 topic echo --json`, roslibpy), recognised by `ranges` without `op` and `msg`"))
+                .into(),
+        );
+    }
+}
+
+/// The pose parameters of `POST /v1/captures`: required with a `text/csv`
+/// body (a 422 naming the first one missing), unused with JSON, whose scan
+/// carries its sensor. OpenAPI cannot make a parameter required for one
+/// content type only, so each says so.
+struct CsvPoseParams;
+
+impl utoipa::Modify for CsvPoseParams {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        let params = api
+            .paths
+            .paths
+            .get_mut("/v1/captures")
+            .and_then(|item| item.post.as_mut())
+            .and_then(|op| op.parameters.as_mut());
+        for p in params.into_iter().flatten() {
+            let what = match p.name.as_str() {
+                "x_mm" => "The scanner's optical centre, world x (mm).",
+                "y_mm" => "The scanner's optical centre, world y (mm).",
+                "yaw_deg" => "World bearing of the scanner's 0° mark, counter-clockwise from +x.",
+                "angle_direction" => {
+                    p.description = Some("`cw` (RPLIDAR, default) or `ccw`. Optional, for a `text/csv` body only.".into());
+                    continue;
+                }
+                _ => continue,
+            };
+            p.description = Some(format!(
+                "{what} **Required with a `text/csv` body** (422 validation-failed naming it when missing); not used with JSON, whose scan holds its sensor."
+            ));
+        }
+    }
+}
 
 /// Bearer API keys on every route but the open ones (which say `security: []`).
 struct SecurityAddon;
@@ -165,7 +224,7 @@ fn common(path: &str, method: &str, op: &mut Operation) {
             );
         }
     }
-    if path != "/healthz" {
+    {
         add(
             op,
             408,
