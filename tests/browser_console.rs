@@ -683,6 +683,23 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     b.js("window.scrollTo(0, 0);", json!([])).await;
     let shot = b.screenshot("console.png").await;
     eprintln!("screenshot: {}", shot.display());
+    // The README's picture of the console is this screenshot:
+    // `PORTLOC_DOCS_SCREENSHOT=1 cargo test --test browser_console` renews
+    // docs/console.png (kept out of ordinary runs, which must not dirty
+    // the tree).
+    let png = std::fs::read(&shot).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "a PNG");
+    let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+    assert!(width >= 1200, "the screenshot is {width} px wide");
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/console.png");
+    if std::env::var_os("PORTLOC_DOCS_SCREENSHOT").is_some() {
+        std::fs::write(&docs, &png).unwrap();
+        eprintln!("wrote {}", docs.display());
+    }
+    assert!(
+        std::fs::read(&docs).is_ok_and(|d| d.starts_with(b"\x89PNG")),
+        "docs/console.png, the README's screenshot (PORTLOC_DOCS_SCREENSHOT=1 makes it)"
+    );
 
     // --- a flat wall: no port, a banner the operator cannot miss
     fill_locate_form(&b, &flat).await;

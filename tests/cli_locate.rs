@@ -34,6 +34,19 @@ fn locate(path: &Path) -> (i32, Value, String) {
     )
 }
 
+/// Whether a port must be found, by fixture name (tests/fixtures/index.json,
+/// written by make_fixtures.sh: a port outside the scanned heights exists,
+/// its truth has a centre, but it must be refused).
+fn must_find() -> std::collections::BTreeMap<String, bool> {
+    let v: Value =
+        serde_json::from_slice(&std::fs::read(fixtures().join("index.json")).unwrap()).unwrap();
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (f["name"].as_str().unwrap().to_string(), f["port"] == true))
+        .collect()
+}
+
 /// Every request fixture (`NAME.json` or `NAME.json.gz`) with its truth.
 fn request_fixtures() -> Vec<(PathBuf, Value)> {
     let mut out = Vec::new();
@@ -68,10 +81,16 @@ fn locate_exits_as_every_fixtures_truth_says() {
         .filter(|(p, _)| p.extension().is_some_and(|e| e == "gz"))
         .count();
     assert!(all.len() >= 30 && gz >= 29, "{} fixtures, {gz} gzip", all.len());
+    let expected = must_find();
+    assert_eq!(expected.len(), all.len(), "every fixture is in index.json");
     for (path, truth) in &all {
         let name = path.file_name().unwrap().to_string_lossy();
+        let stem = name.trim_end_matches(".gz").trim_end_matches(".json");
+        let find = *expected
+            .get(stem)
+            .unwrap_or_else(|| panic!("{stem} is not in index.json"));
         let (code, v, stderr) = locate(path);
-        if truth["port"] == true {
+        if find {
             assert_eq!(code, 0, "{name}: {stderr} {v}");
             let (c, t) = (&v["center_mm"], &truth["center_mm"]);
             let e: f64 = ["x", "y", "z"]
@@ -155,6 +174,7 @@ fn exit_code_lines(help: &str) -> Vec<String> {
         .unwrap_or_else(|| panic!("no exit codes in {help}"));
     block
         .lines()
+        .skip(1) // the rest of the "Exit codes:" line
         .map(str::trim)
         .take_while(|l| !l.is_empty())
         .map(str::to_string)

@@ -525,11 +525,8 @@ async fn a_bare_laserscan_appends_like_its_rosbridge_message() {
     let ids = [create_capture(&app).await, create_capture(&app).await];
     let fixture = std::fs::read_to_string(fixtures_dir().join("formats/rosbridge_laserscan.json")).unwrap();
     // Python's bare non-finite tokens as the strings bridges also send
-    let quoted = fixture
-        .replace("-Infinity", "\"-inf\"")
-        .replace("Infinity", "\"inf\"")
-        .replace("NaN", "\"nan\"");
-    let bare: Vec<String> = serde_json::Deserializer::from_str(&quoted)
+    let quoted = portloc::formats::rosbridge::quote_bare_non_finite(fixture.as_bytes()).into_owned();
+    let bare: Vec<String> = serde_json::Deserializer::from_slice(&quoted)
         .into_iter::<Value>()
         .map(|m| m.unwrap()["msg"].to_string())
         .collect();

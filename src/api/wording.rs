@@ -47,7 +47,13 @@ pub struct Worded {
 /// `field` (the last named segment of its path, for a unit hint).
 /// `malformed` is the format's own verdict on syntax errors.
 pub fn word(msg: &str, field: Option<&str>, malformed: bool) -> Worded {
+    // minicbor-serde prefixes serde's own messages
     let msg = msg.trim();
+    // ("decode error: ..." or "decode error at position 12: ...")
+    let msg = match msg.strip_prefix("decode error") {
+        Some(rest) => rest.split_once(": ").map_or(msg, |(_, m)| m),
+        None => msg,
+    };
     let plain = |mistake, detail: String| Worded {
         mistake,
         field: None,
@@ -256,8 +262,8 @@ fn found_words(f: &str) -> String {
         return format!("the string \"{}\"", clip(&v));
     }
     match f {
-        "sequence" => "an array".into(),
-        "map" => "an object".into(),
+        "sequence" | "array" => "an array".into(),
+        "map" | "object" => "an object".into(),
         "unit value" | "null" | "unit" => "null".into(),
         "byte array" => "bytes".into(),
         "Option value" => "a value".into(),

@@ -324,7 +324,7 @@ fn kind(v: &Value) -> &'static str {
 /// `json.dumps` emits (outside strings) as the strings `"nan"`, `"inf"` and
 /// `"-inf"`, so that standard JSON parsers read them. Borrows the input when
 /// there is nothing to rewrite.
-fn quote_bare_non_finite(input: &[u8]) -> Cow<'_, [u8]> {
+pub fn quote_bare_non_finite(input: &[u8]) -> Cow<'_, [u8]> {
     const TOKENS: [(&[u8], &[u8]); 3] = [
         (b"-Infinity", b"\"-inf\""),
         (b"Infinity", b"\"inf\""),
