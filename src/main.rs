@@ -226,15 +226,17 @@ fn print_or(code: ExitCode, text: &str) -> ExitCode {
     }
 }
 
-fn write_out(path: &PathBuf, bytes: &[u8]) -> std::io::Result<()> {
+/// Writes `bytes` to `path` ("-": stdout). `Ok(false)`: stdout's reader
+/// went away (EPIPE), which is no failure, but nothing more is to be said.
+fn write_out(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<bool> {
     if path.as_os_str() == "-" {
         let mut out = std::io::stdout().lock();
         match out.write_all(bytes).and_then(|_| out.flush()) {
-            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
-            r => r,
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(false),
+            r => r.map(|()| true),
         }
     } else {
-        std::fs::write(path, bytes)
+        std::fs::write(path, bytes).map(|()| true)
     }
 }
 
@@ -248,7 +250,7 @@ fn max_request_bytes() -> usize {
 /// its magic bytes, then JSON or CBOR (by the extension `.cbor` or by the
 /// first byte: a CBOR map, major type 5). `Err` carries the exit code and
 /// the message.
-fn read_request(path: &PathBuf) -> Result<(portloc::api::BodyFormat, Vec<u8>), (u8, String)> {
+fn read_request(path: &std::path::Path) -> Result<(portloc::api::BodyFormat, Vec<u8>), (u8, String)> {
     use std::io::Read;
     let name = path.display();
     let mut raw = Vec::new();
@@ -293,7 +295,7 @@ fn read_request(path: &PathBuf) -> Result<(portloc::api::BodyFormat, Vec<u8>), (
 }
 
 /// `portloc locate`: exit 0 found, 3 no port, 2 invalid, 1 cannot read.
-fn locate(request: &PathBuf) -> ExitCode {
+fn locate(request: &std::path::Path) -> ExitCode {
     let (format, bytes) = match read_request(request) {
         Ok(r) => r,
         Err((code, msg)) => {
@@ -328,7 +330,7 @@ fn locate(request: &PathBuf) -> ExitCode {
 fn simulate(
     scene: &portloc::simulate::SceneOptions,
     seed: u64,
-    out: &PathBuf,
+    out: &std::path::Path,
     truth: Option<PathBuf>,
 ) -> ExitCode {
     let (req, t) = match portloc::simulate::request(scene, seed) {
@@ -341,13 +343,19 @@ fn simulate(
     let body = serde_json::to_vec(&req).unwrap_or_default();
     let truth_path =
         truth.or_else(|| (out.as_os_str() != "-").then(|| out.with_extension("truth.json")));
-    let res = write_out(out, &body).and_then(|_| match &truth_path {
-        Some(p) => std::fs::write(p, serde_json::to_vec_pretty(&t).unwrap_or_default()),
-        None => Ok(()),
+    let res = write_out(out, &body).and_then(|whole| match &truth_path {
+        Some(p) => std::fs::write(p, serde_json::to_vec_pretty(&t).unwrap_or_default())
+            .map(|()| whole),
+        None => Ok(whole),
     });
-    if let Err(e) = res {
-        eprintln!("portloc: {e}");
-        return ExitCode::from(1);
+    match res {
+        Err(e) => {
+            eprintln!("portloc: {e}");
+            return ExitCode::from(1);
+        }
+        // the reader of stdout went away: end quietly (tests/cli_pipe.rs)
+        Ok(false) => return ExitCode::SUCCESS,
+        Ok(true) => {}
     }
     let line = simulate_summary(&req, &t, out, truth_path.as_ref(), body.len());
     if out.as_os_str() == "-" {

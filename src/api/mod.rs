@@ -1,6 +1,11 @@
 //! The API boundary: wire types and the locate use case, shared by the HTTP
 //! adapter, the CLI and the job workers. No axum here.
 
+// `Problem` (an RFC 9457 body, about 280 bytes) is the error of every
+// fallible function here by design: it is built once per refused request,
+// and boxing it would buy nothing on the success path.
+#![allow(clippy::result_large_err)]
+
 pub mod dto;
 pub mod jobs;
 pub mod strict;
@@ -235,10 +240,14 @@ pub fn problem_of(e: &LocateError) -> Problem {
         LocateError::InvalidScan(s) => {
             let mut segs = vec!["scan"];
             segs.extend(s.path.iter().map(|x| x.as_str()));
-            Problem::at(Kind::ValidationFailed, pointer(&segs), s.message.clone())
+            Problem::at(
+                Kind::ValidationFailed,
+                pointer(&segs),
+                wording::scrub(&s.message),
+            )
         }
         LocateError::InvalidConfig { path, message } => {
-            Problem::at(Kind::ValidationFailed, path.clone(), message.clone())
+            Problem::at(Kind::ValidationFailed, path.clone(), wording::scrub(message))
         }
         LocateError::PortNotFound(n) => {
             let mut p = Problem::new(Kind::PortNotFound, n.to_string());

@@ -29,10 +29,11 @@ where
 }
 
 /// Decodes a query string into `T`; the problem names the parameter at fault.
+#[allow(clippy::result_large_err)] // the problem is the answer (see api)
 pub fn decode_query<T: DeserializeOwned>(query: &str) -> Result<T, Problem> {
     let de = serde_urlencoded::Deserializer::new(form_urlencoded::parse(query.as_bytes()));
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let msg = e.inner().to_string();
+        let msg = crate::api::wording::scrub(&e.inner().to_string());
         let from_path = e
             .path()
             .iter()
