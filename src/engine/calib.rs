@@ -3,10 +3,10 @@
 //!
 //! # Frames
 //!
-//! The scanner frame S has its origin at the optical centre, x toward the
-//! 0° mark, y 90° counter-clockwise from it seen from above, z up. A located
-//! centre is, in S, the planar point `q = (qx, qy)` seen at slide height
-//! `z_c`. The world point is
+//! Those of [`super::pose`]: the scanner frame S has its origin at the
+//! optical centre, x toward the 0° mark, y 90° counter-clockwise from it seen
+//! from above, z up. A located centre is, in S, the planar point
+//! `q = (qx, qy)` seen at slide height `z_c`. The world point is
 //!
 //! ```text
 //! p = Trans(x, y, z_c) · Rz(yaw) · (R_c · (qx, qy, 0) + d)
@@ -33,6 +33,7 @@
 //! comes from the normal equations and includes what the fixed parameters'
 //! prior does to the free ones. Pure and deterministic.
 
+use super::pose::{MountCorrection, RigPose};
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 pub type Matrix6 = SMatrix<f64, 6, 6>;
@@ -77,55 +78,6 @@ impl Param {
 
     pub fn is_angle(self) -> bool {
         matches!(self, Param::Yaw | Param::Pitch | Param::Roll)
-    }
-}
-
-/// A rigid mounting correction in the scanner's own frame: offsets in mm,
-/// angles in degrees.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Correction {
-    pub dx_mm: f64,
-    pub dy_mm: f64,
-    pub dz_mm: f64,
-    pub yaw_deg: f64,
-    pub pitch_deg: f64,
-    pub roll_deg: f64,
-}
-
-impl Correction {
-    /// θ in internal units (mm, mm, mm, rad, rad, rad).
-    pub fn to_theta(&self) -> Vector6 {
-        Vector6::new(
-            self.dx_mm,
-            self.dy_mm,
-            self.dz_mm,
-            self.yaw_deg.to_radians(),
-            self.pitch_deg.to_radians(),
-            self.roll_deg.to_radians(),
-        )
-    }
-
-    pub fn from_theta(t: &Vector6) -> Correction {
-        Correction {
-            dx_mm: t[0],
-            dy_mm: t[1],
-            dz_mm: t[2],
-            yaw_deg: t[3].to_degrees(),
-            pitch_deg: t[4].to_degrees(),
-            roll_deg: t[5].to_degrees(),
-        }
-    }
-
-    /// The value of one parameter, in API units.
-    pub fn get(&self, p: Param) -> f64 {
-        match p {
-            Param::Dx => self.dx_mm,
-            Param::Dy => self.dy_mm,
-            Param::Dz => self.dz_mm,
-            Param::Yaw => self.yaw_deg,
-            Param::Pitch => self.pitch_deg,
-            Param::Roll => self.roll_deg,
-        }
     }
 }
 
@@ -229,7 +181,7 @@ pub struct PositionResidual {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Calibration {
-    pub correction: Correction,
+    pub correction: MountCorrection,
     /// Covariance of θ's error (mm, mm, mm, rad, rad, rad): what a locate
     /// through the calibrated rig propagates.
     pub covariance: Matrix6,
@@ -248,9 +200,9 @@ pub struct Calibration {
 
 impl Calibration {
     /// 1-sigma of each parameter in API units (mm, degrees).
-    pub fn sigma(&self) -> Correction {
+    pub fn sigma(&self) -> MountCorrection {
         let d = SVector::<f64, 6>::from_fn(|i, _| self.covariance[(i, i)].max(0.0).sqrt());
-        Correction::from_theta(&d)
+        MountCorrection::from_params(&d)
     }
 }
 
@@ -309,57 +261,24 @@ impl std::fmt::Display for CalibError {
     }
 }
 
-fn rot_x(a: f64) -> Matrix3<f64> {
-    let (s, c) = a.sin_cos();
-    Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
-}
-
-fn rot_y(a: f64) -> Matrix3<f64> {
-    let (s, c) = a.sin_cos();
-    Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
-}
-
-fn rot_z(a: f64) -> Matrix3<f64> {
-    let (s, c) = a.sin_cos();
-    Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
-}
-
-/// [v]× for the unit axes: the generators of the rotations.
-fn hat(axis: usize) -> Matrix3<f64> {
-    match axis {
-        0 => Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0),
-        1 => Matrix3::new(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0),
-        _ => Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-    }
-}
-
 /// The world point of a located centre under the correction θ, and its
 /// Jacobians: 3×6 with respect to θ, and 3×3 with respect to (qx, qy, z_c).
 pub fn world_point(
     o: &Observation,
     theta: &Vector6,
 ) -> (Vector3<f64>, SMatrix<f64, 3, 6>, Matrix3<f64>) {
-    let dyaw = if o.yaw_measured { 0.0 } else { theta[3] };
-    let (rz, ry, rx) = (rot_z(dyaw), rot_y(theta[4]), rot_x(theta[5]));
-    let rc = rz * ry * rx;
-    let q = Vector3::new(o.q_mm[0], o.q_mm[1], 0.0);
-    let d = Vector3::new(theta[0], theta[1], theta[2]);
-    let ryaw = rot_z(o.yaw_deg.to_radians());
-    let p = Vector3::new(o.x_mm, o.y_mm, o.z_c_mm) + ryaw * (rc * q + d);
-    let mut j = SMatrix::<f64, 3, 6>::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&ryaw);
-    if !o.yaw_measured {
-        j.set_column(3, &(ryaw * rz * hat(2) * ry * rx * q));
-    }
-    j.set_column(4, &(ryaw * rz * ry * hat(1) * rx * q));
-    j.set_column(5, &(ryaw * rc * hat(0) * q));
-    let m = ryaw * rc;
-    let jq = Matrix3::from_columns(&[
-        m.column(0).into_owned(),
-        m.column(1).into_owned(),
-        Vector3::z(),
-    ]);
-    (p, j, jq)
+    let pose = RigPose {
+        x_mm: o.x_mm,
+        y_mm: o.y_mm,
+        yaw_rad: o.yaw_deg.to_radians(),
+        yaw_measured: o.yaw_measured,
+        correction: MountCorrection::from_params(theta),
+    };
+    (
+        pose.to_world(o.q_mm, o.z_c_mm),
+        pose.jacobian_params(o.q_mm),
+        pose.jacobian_centre(),
+    )
 }
 
 /// The residual's covariance at θ: the located centre's, carried through
@@ -684,7 +603,7 @@ pub fn calibrate(obs: &[Observation], cfg: &CalibConfig) -> Result<Calibration, 
         });
     }
     Ok(Calibration {
-        correction: Correction::from_theta(&theta),
+        correction: MountCorrection::from_params(&theta),
         covariance: cov,
         fixed: fixed.iter().map(|&i| Param::ALL[i]).collect(),
         measured_per_scan: measured.iter().map(|&i| Param::ALL[i]).collect(),
@@ -701,7 +620,7 @@ pub fn calibrate(obs: &[Observation], cfg: &CalibConfig) -> Result<Calibration, 
 /// The covariance a calibration adds to a centre located through the rig:
 /// J_θ Σ_θ J_θᵀ at that position.
 pub fn propagate(o: &Observation, cal: &Calibration) -> Matrix3<f64> {
-    let (_, j, _) = world_point(o, &cal.correction.to_theta());
+    let (_, j, _) = world_point(o, &cal.correction.params());
     j * cal.covariance * j.transpose()
 }
 
@@ -713,8 +632,8 @@ mod tests {
     use rand_distr::{Distribution, StandardNormal};
 
     /// The true rig: 1.2 / −0.9 / +1.4 mm off, yaw 1.5°, tilted 0.25°.
-    fn truth() -> Correction {
-        Correction {
+    fn truth() -> MountCorrection {
+        MountCorrection {
             dx_mm: 1.2,
             dy_mm: -0.9,
             dz_mm: 1.4,
@@ -740,7 +659,7 @@ mod tests {
         rng: &mut ChaCha8Rng,
         (x, y, z, range, ang_deg): (f64, f64, f64, f64, f64),
         yaw_measured: bool,
-        c: &Correction,
+        c: &MountCorrection,
     ) -> Observation {
         let a = ang_deg.to_radians();
         let q_true = [range * a.cos(), range * a.sin()];
@@ -754,7 +673,7 @@ mod tests {
             cov_s: sigma_s(),
             truth_mm: Vector3::zeros(),
         };
-        let (p, _, _) = world_point(&o, &c.to_theta());
+        let (p, _, _) = world_point(&o, &c.params());
         let cfg = CalibConfig::default();
         let n = |rng: &mut ChaCha8Rng, s: f64| -> f64 {
             let z: f64 = StandardNormal.sample(rng);
@@ -798,7 +717,7 @@ mod tests {
             false,
             &truth(),
         );
-        let t = truth().to_theta();
+        let t = truth().params();
         let (_, j, jq) = world_point(&o, &t);
         for k in 0..6 {
             let h = if Param::ALL[k].is_angle() { 1e-7 } else { 1e-5 };
@@ -846,11 +765,11 @@ mod tests {
         let (p, _, _) = world_point(&o, &Vector6::zeros());
         assert!((p - Vector3::new(302.0 - 3.0, 355.0 - 300.0, 170.0)).norm() < 1e-9);
         // a pure pitch tips the far point down: z −= qx·sin(pitch)
-        let c = Correction {
+        let c = MountCorrection {
             pitch_deg: 0.25,
             ..Default::default()
         };
-        let (p2, _, _) = world_point(&o, &c.to_theta());
+        let (p2, _, _) = world_point(&o, &c.params());
         let dz = 300.0 * 0.25f64.to_radians().sin();
         assert!((p2.z - (170.0 + dz)).abs() < 1e-9, "{}", p2.z);
     }
@@ -862,7 +781,7 @@ mod tests {
             let obs = six_positions(seed, false);
             let cal = calibrate(&obs, &CalibConfig::default()).expect("calibrates");
             assert!(cal.fixed.is_empty(), "seed {seed}: fixed {:?}", cal.fixed);
-            let e = cal.correction.to_theta() - truth().to_theta();
+            let e = cal.correction.params() - truth().params();
             let d2 = (e.transpose() * cal.covariance.try_inverse().unwrap() * e)[0];
             worst = worst.max(d2);
             assert!(cal.before.rms_mm > 5.0, "the yaw error shows before");
@@ -894,7 +813,7 @@ mod tests {
         for seed in 100..100 + n {
             let obs = six_positions(seed, false);
             let cal = calibrate(&obs, &CalibConfig::default()).unwrap();
-            let e = cal.correction.to_theta() - truth().to_theta();
+            let e = cal.correction.params() - truth().params();
             sum += (e.transpose() * cal.covariance.try_inverse().unwrap() * e)[0];
         }
         let mean = sum / n as f64;
@@ -910,7 +829,7 @@ mod tests {
         assert_eq!(cal.measured_per_scan, vec![Param::Yaw]);
         assert!(!cal.fixed.contains(&Param::Yaw));
         assert_eq!(cal.correction.yaw_deg, 0.0);
-        let e = cal.correction.to_theta() - truth_no_yaw.to_theta();
+        let e = cal.correction.params() - truth_no_yaw.params();
         assert!(e.fixed_rows::<3>(0).norm() < 0.3, "{:?}", cal.correction);
     }
 
@@ -939,7 +858,7 @@ mod tests {
         // a new position at that range is predicted well, and honestly
         let mut rng = ChaCha8Rng::seed_from_u64(99);
         let o = position(&mut rng, (310.0, 5.0, 160.0, 400.0, 180.0), true, &c);
-        let (p, _, _) = world_point(&o, &cal.correction.to_theta());
+        let (p, _, _) = world_point(&o, &cal.correction.params());
         let e = (p - o.truth_mm).norm();
         assert!(e < 0.4, "error {e}");
         // at another range the fixed parameter's prior shows in the propagated sigma
