@@ -222,8 +222,8 @@ async fn a_job_survives_storage_going_away_under_it() {
     })
     .await;
     let (_, scan) = request_parts("paper-front-s0");
-    // the result write fails: complete never gets through while down
-    storage.set_only(Fault::Unreachable, &["complete", "put_result"]);
+    // the result writes fail: complete never gets through while down
+    storage.set_only(Fault::Unreachable, &["complete", "record_position"]);
     let r = app
         .client
         .post(app.url("/v1/jobs"))
@@ -250,6 +250,101 @@ async fn a_job_survives_storage_going_away_under_it() {
     assert_eq!(job["status"], "succeeded", "{job}");
     assert_eq!(job["positions"].as_array().unwrap().len(), 2, "{job}");
     assert_eq!(list(&app, "/v1/jobs").await.len(), 1);
+}
+
+/// A counter of `/metrics` (0 before it was first counted).
+async fn counter(app: &TestApp, name: &str) -> u64 {
+    let text = app
+        .client
+        .get(app.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+/// The results recorded for a job, as `(label, id)`.
+async fn job_results(app: &TestApp, job_id: &str) -> Vec<(String, String)> {
+    let mut out: Vec<(String, String)> = list(app, "/v1/results?limit=1000")
+        .await
+        .into_iter()
+        .filter(|r| r["job_id"] == job_id)
+        .map(|r| {
+            let label = r["position_label"].as_str().unwrap_or("?").to_string();
+            (label, r["id"].as_str().unwrap().to_string())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// A worker cut off between recording its positions and completing the job
+/// (completion never gets through, so it gives up and its lease runs out,
+/// as after a SIGKILL): the rescuer takes every position from its record,
+/// runs none again, and the job's figures are those of the records.
+#[tokio::test]
+async fn a_job_cut_off_between_its_records_and_its_completion_resumes_from_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
+    let storage = FaultyStorage::new(real);
+    let app = spawn_app_on(storage.clone(), dir, |c| {
+        c.jobs.poll = Duration::from_millis(50);
+        c.jobs.lease = Duration::from_millis(1500);
+        c.jobs.heartbeat = Duration::from_millis(500);
+    })
+    .await;
+    let (_, scan) = request_parts("paper-front-s0");
+    let resumed_before = counter(&app, "portloc_jobs_positions_resumed_total").await;
+    storage.set_only(Fault::Unreachable, &["complete"]);
+    let r = app
+        .post_job(
+            &job_body(vec![
+                json!({"label": "a", "scan": scan}),
+                json!({"label": "b", "scan": scan}),
+            ]),
+            None,
+        )
+        .await;
+    assert_eq!(r.status(), 202);
+    let id = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // both positions recorded, then every try to complete failed: the worker gave up
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while storage.failed.load(std::sync::atomic::Ordering::Relaxed) < 4 {
+        assert!(Instant::now() < deadline, "the job never tried to complete");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let recorded = job_results(&app, &id).await;
+    assert_eq!(recorded.len(), 2, "{recorded:?}");
+    storage.set(Fault::None);
+    let job = app.poll_job(&id).await;
+    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(job["attempts"], 2, "rescued once: {job}");
+    assert_eq!(
+        job_results(&app, &id).await,
+        recorded,
+        "no position recorded twice"
+    );
+    for (i, (label, result_id)) in recorded.iter().enumerate() {
+        assert_eq!(job["positions"][i]["label"], label.as_str());
+        assert_eq!(
+            job["positions"][i]["result"]["result_id"],
+            result_id.as_str()
+        );
+    }
+    assert_eq!(job["fused"]["positions_used"], 2, "{job}");
+    assert_eq!(
+        counter(&app, "portloc_jobs_positions_resumed_total").await - resumed_before,
+        2,
+        "neither position ran again"
+    );
 }
 
 /// The enqueue commits but its answer is lost: the client sees 503 and

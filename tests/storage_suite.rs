@@ -9,13 +9,15 @@
 //! pool tests also run under `tokio::time::pause()`; waiting for something
 //! to happen is polling with a deadline.
 
+use portloc::engine::{AngleDirection, Rotation, Scan, SensorPose};
 use portloc::jobs::{
     job_json, Backoff, CallbackConfig, JobRunner, JobRunnerConfig, PositionError, PositionLocator,
+    PositionRun,
 };
 use portloc::storage::{
-    sha256_hex, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, Idempotency, JobStatus,
-    ManualClock, NewCapture, NewJob, NewResult, PgStorage, RetentionPolicy, SqliteStorage, Storage,
-    StorageError, StorageOptions,
+    sha256_hex, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, EncodedScan, Idempotency,
+    JobStatus, ManualClock, NewCapture, NewJob, NewResult, PgStorage, PositionRecord,
+    RetentionPolicy, SqliteStorage, Storage, StorageError, StorageOptions,
 };
 use serde_json::{json, Value};
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -98,7 +100,7 @@ async fn results_with_fsync_on_are_stored_alike() {
             .unwrap();
         let got = storage.get_result(&meta.id).await.unwrap().expect("stored");
         assert_eq!(got.meta.id, meta.id);
-        assert_eq!(got.scan.as_deref(), Some(&b"{\"scan\":1}"[..]));
+        assert_eq!(decoded(&got.scan), Some(scan_from(b"{\"scan\":1}")));
         // and the writer takes the next write
         storage.put_result(located(None, None)).await.unwrap();
     }
@@ -285,12 +287,14 @@ suite!(
     result_pagination_and_since,
     results_are_pruned_by_age,
     result_outlives_its_capture_and_job,
+    positions_are_recorded_exactly_once,
     concurrent_claimers_get_disjoint_jobs,
     runner_runs_fuses_and_scores,
     runner_retries_then_fails,
     runner_cancels_between_positions,
     runner_heartbeats_the_lease,
     runner_loses_a_rescued_job,
+    runner_resumes_a_killed_job_after_its_recorded_positions,
     runner_releases_at_shutdown,
     runner_finishes_within_grace,
     runner_delivers_callbacks,
@@ -350,11 +354,28 @@ async fn job(h: &Harness, id: &str) -> portloc::storage::JobRecord {
         .expect("the job exists")
 }
 
+/// A small scan made from `bytes` (its angles), distinct for distinct bytes.
+fn scan_from(bytes: &[u8]) -> Scan {
+    Scan {
+        sensor: SensorPose::new(0.0, 0.0, 90.0, AngleDirection::Cw),
+        rotations: vec![Rotation {
+            z_mm: bytes.len() as f64,
+            angle_deg: bytes.iter().map(|&b| f64::from(b) / 64.0).collect(),
+            distance_mm: vec![512.25; bytes.len()],
+            quality: None,
+        }],
+    }
+}
+
+/// A stored scan, decoded.
+fn decoded(scan: &Option<portloc::storage::StoredScan>) -> Option<Scan> {
+    scan.as_ref()
+        .map(|s| s.decode().expect("a readable stored scan"))
+}
+
 async fn put(h: &Harness, body: &[u8]) -> String {
     let capture = NewCapture {
-        layers: 3,
-        samples: 42,
-        body: body.to_vec(),
+        scan: EncodedScan::encode(&scan_from(body)),
     };
     h.storage
         .put_capture(capture)
@@ -380,13 +401,15 @@ async fn ping_and_backend(h: &Harness) {
 }
 
 async fn capture_round_trip(h: &Harness) {
-    let body = br#"{"layers":[1,2,3]}"#.to_vec();
+    let scan = Scan {
+        rotations: vec![scan_from(b"abc").rotations[0].clone(); 3],
+        ..scan_from(b"")
+    };
+    let encoded = EncodedScan::encode(&scan);
     let meta = h
         .storage
         .put_capture(NewCapture {
-            layers: 3,
-            samples: 1200,
-            body: body.clone(),
+            scan: encoded.clone(),
         })
         .await
         .unwrap();
@@ -395,10 +418,10 @@ async fn capture_round_trip(h: &Harness) {
         "{}",
         meta.id
     );
-    assert_eq!(meta.sha256, sha256_hex(&body));
+    assert_eq!(meta.sha256, sha256_hex(encoded.as_bytes()));
     assert_eq!(
         (meta.layers, meta.samples, meta.size_bytes),
-        (3, 1200, body.len() as u64)
+        (3, 9, encoded.as_bytes().len() as u64)
     );
     assert_eq!(meta.created_at, h.now());
 
@@ -408,12 +431,45 @@ async fn capture_round_trip(h: &Harness) {
         .await
         .unwrap()
         .expect("stored");
-    assert_eq!(got.body, body);
+    assert_eq!(got.scan.as_bytes(), encoded.as_bytes());
+    assert_eq!(got.scan.decode().unwrap(), scan);
     assert_eq!(got.meta, meta);
     assert_eq!(
         h.storage.get_capture_meta(&meta.id).await.unwrap(),
         Some(meta.clone())
     );
+
+    // A row written before the codec (the scan's JSON text) reads back as it was.
+    let legacy = br#"{"sensor":{"x_mm":0.0,"y_mm":0.0,"yaw_deg":90.0,"angle_direction":"cw"},"layers":[{"z_mm":3.0,"angle_deg":[1.515625,1.53125,1.546875],"distance_mm":[512.25,null,512.25]}]}"#;
+    let insert = format!(
+        "INSERT INTO captures (id, created_at_us, layers, samples, sha256, size_bytes, body) \
+         VALUES ('cap_0123456789abcdef0123456789abcdef', 0, 1, 3, '{}', {}, $1)",
+        sha256_hex(legacy),
+        legacy.len()
+    );
+    match &h.raw {
+        Raw::Sqlite(pool) => sqlx::query(AssertSqlSafe(insert.clone()))
+            .bind(&legacy[..])
+            .execute(pool)
+            .await
+            .map(drop),
+        Raw::Pg(pool) => sqlx::query(AssertSqlSafe(insert))
+            .bind(&legacy[..])
+            .execute(pool)
+            .await
+            .map(drop),
+    }
+    .unwrap();
+    let old = h
+        .storage
+        .get_capture("cap_0123456789abcdef0123456789abcdef")
+        .await
+        .unwrap()
+        .expect("stored");
+    assert_eq!(old.scan.version(), 0);
+    let mut expected = scan_from(b"abc");
+    expected.rotations[0].distance_mm[1] = 0.0;
+    assert_eq!(old.scan.decode().unwrap(), expected);
 
     let other = put(h, b"{}").await;
     assert_ne!(other, meta.id);
@@ -523,14 +579,11 @@ async fn capture_writes_are_atomic(h: &Harness) {
     let mut handles = Vec::new();
     for i in 0..24usize {
         let storage = h.storage.clone();
-        let body: Vec<u8> =
-            format!("{{\"n\":{i},\"pad\":\"{}\"}}", "x".repeat(i * 4096)).into_bytes();
+        let body = vec![b'x'; i * 4096 + 1];
         let task = tokio::spawn(async move {
             storage
                 .put_capture(NewCapture {
-                    layers: 1,
-                    samples: 1,
-                    body,
+                    scan: EncodedScan::encode(&scan_from(&body)),
                 })
                 .await
         });
@@ -566,9 +619,9 @@ async fn capture_writes_are_atomic(h: &Harness) {
             .await
             .unwrap()
             .expect("whole");
-        assert_eq!(capture.body.len() as u64, meta.size_bytes);
-        let v: Value = serde_json::from_slice(&capture.body).expect("a whole JSON body");
-        assert!(v["n"].is_u64());
+        assert_eq!(capture.scan.as_bytes().len() as u64, meta.size_bytes);
+        let scan = capture.scan.decode().expect("a whole scan");
+        assert_eq!(scan.rotations[0].z_mm as u64 % 4096, 1);
     }
 }
 
@@ -1337,9 +1390,10 @@ fn located(capture_id: Option<&str>, scan: Option<&[u8]>) -> NewResult {
         source: "locate".into(),
         job_id: None,
         position_label: None,
+        position_index: None,
         capture_id: capture_id.map(Into::into),
         request: json!({"method": "fit", "tolerance_mm": 5.0}),
-        scan: scan.map(<[u8]>::to_vec),
+        scan: scan.map(|b| EncodedScan::encode(&scan_from(b))),
         outcome: "found".into(),
         response: json!({"centre_mm": {"x": 1.5, "y": -2.25, "z": 300.0}, "confidence": 0.93}),
         confidence: Some(0.93),
@@ -1350,6 +1404,25 @@ fn located(capture_id: Option<&str>, scan: Option<&[u8]>) -> NewResult {
 
 async fn put_result(h: &Harness, r: NewResult) -> String {
     h.storage.put_result(r).await.expect("put_result").id
+}
+
+/// Position `index` of `job_id`, as a worker records it.
+fn position(job_id: &str, index: u32, capture_id: Option<&str>) -> NewResult {
+    NewResult {
+        source: "job".into(),
+        job_id: Some(job_id.into()),
+        position_label: Some(format!("p{index}")),
+        position_index: Some(index),
+        ..located(capture_id, None)
+    }
+}
+
+/// Records a position that must be new.
+async fn record(h: &Harness, token: &str, r: NewResult) -> portloc::storage::ResultMeta {
+    match h.storage.record_position(token, r).await.unwrap() {
+        PositionRecord::Recorded(meta) => meta,
+        other => panic!("not recorded: {other:?}"),
+    }
 }
 
 async fn result_round_trip(h: &Harness) {
@@ -1385,23 +1458,30 @@ async fn result_round_trip(h: &Harness) {
     assert_eq!(got.meta, meta);
     assert_eq!(got.request, with_scan.request);
     assert_eq!(got.response, with_scan.response);
-    assert_eq!(got.scan.as_deref(), Some(&scan[..]));
+    assert_eq!(decoded(&got.scan), Some(scan_from(scan)));
 
-    // A job position's not-found, from a stored capture, no scan copy, no timings.
+    // A job position's not-found, from a stored capture, no scan copy, no
+    // timings, recorded by the worker holding the job.
     let capture = put(h, b"{}").await;
+    let job_id = enqueue(h, request(&[&capture])).await;
+    let lease = h
+        .storage
+        .claim("w", LEASE)
+        .await
+        .unwrap()
+        .unwrap()
+        .lease_token;
     h.clock.advance(SECOND);
     let job_result = NewResult {
-        source: "job".into(),
-        job_id: Some("job_0123456789abcdef0123456789abcdef".into()),
         position_label: Some("y+50".into()),
         outcome: "not_found".into(),
         response: json!({"type": "/problems/port-not-found", "status": 422}),
         confidence: None,
         engine_us: None,
         total_us: None,
-        ..located(Some(&capture), None)
+        ..position(&job_id, 0, Some(&capture))
     };
-    let meta2 = h.storage.put_result(job_result.clone()).await.unwrap();
+    let meta2 = record(h, &lease, job_result.clone()).await;
     assert_ne!(meta2.id, meta.id);
     let got = h
         .storage
@@ -1413,6 +1493,7 @@ async fn result_round_trip(h: &Harness) {
     assert_eq!(got.meta.created_at, h.now());
     assert_eq!(got.meta.job_id, job_result.job_id);
     assert_eq!(got.meta.position_label.as_deref(), Some("y+50"));
+    assert_eq!(got.meta.position_index, Some(0));
     assert_eq!(got.meta.capture_id.as_deref(), Some(capture.as_str()));
     assert_eq!(
         (got.meta.confidence, got.meta.engine_us, got.meta.total_us),
@@ -1428,8 +1509,8 @@ async fn result_round_trip(h: &Harness) {
         .await
         .unwrap();
     assert_eq!(
-        h.storage.get_result(&empty.id).await.unwrap().unwrap().scan,
-        Some(Vec::new())
+        decoded(&h.storage.get_result(&empty.id).await.unwrap().unwrap().scan),
+        Some(scan_from(b""))
     );
     let error = h
         .storage
@@ -1482,6 +1563,12 @@ async fn result_rejects_bad_input(h: &Harness) {
             job_id: Some("job_x".into()),
             ..located(None, None)
         },
+        NewResult {
+            position_index: Some(0),
+            ..located(None, None)
+        },
+        // a job's position goes through record_position
+        position("job_x", 0, None),
         NewResult {
             confidence: Some(f64::NAN),
             ..located(None, None)
@@ -1634,16 +1721,15 @@ async fn results_are_pruned_by_age(h: &Harness) {
         results: 7 * day,
     };
     let old = put_result(h, located(None, Some(b"{}"))).await;
-    let old_job = put_result(
-        h,
-        NewResult {
-            source: "job".into(),
-            job_id: Some("job_0123456789abcdef0123456789abcdef".into()),
-            position_label: Some("front".into()),
-            ..located(None, None)
-        },
-    )
-    .await;
+    let job_id = enqueue(h, request(&[])).await;
+    let lease = h
+        .storage
+        .claim("w", LEASE)
+        .await
+        .unwrap()
+        .unwrap()
+        .lease_token;
+    let old_job = record(h, &lease, position(&job_id, 0, None)).await.id;
     h.clock.advance(5 * day);
     let middle = put_result(h, located(None, None)).await;
     h.clock.advance(2 * day);
@@ -1690,16 +1776,13 @@ async fn result_outlives_its_capture_and_job(h: &Harness) {
     let pruned_capture = put(h, b"{\"scan\":2}").await;
     let job_id = enqueue(h, request(&[&pruned_capture])).await;
     let c = h.storage.claim("w", LEASE).await.unwrap().unwrap();
-    let in_job = put_result(
+    let in_job = record(
         h,
-        NewResult {
-            source: "job".into(),
-            job_id: Some(job_id.clone()),
-            position_label: Some("p0".into()),
-            ..located(Some(&pruned_capture), None)
-        },
+        &c.lease_token,
+        position(&job_id, 0, Some(&pruned_capture)),
     )
-    .await;
+    .await
+    .id;
     assert!(h
         .storage
         .complete(&job_id, &c.lease_token, &json!({}), JobStatus::Succeeded)
@@ -1737,6 +1820,98 @@ async fn result_outlives_its_capture_and_job(h: &Harness) {
     assert!(h.storage.get_result(&direct).await.unwrap().is_some());
 }
 
+/// A job's position has one result, by the unique constraint on (job,
+/// position index): a second record is refused and the first one stands;
+/// only the lease holder records; two racing records leave one.
+async fn positions_are_recorded_exactly_once(h: &Harness) {
+    let job_id = enqueue(h, request(&[])).await;
+    let first = h.storage.claim("a", LEASE).await.unwrap().unwrap();
+    let m0 = record(h, &first.lease_token, position(&job_id, 0, None)).await;
+    assert_eq!(m0.position_index, Some(0));
+    let again = NewResult {
+        response: json!({"another": "answer"}),
+        ..position(&job_id, 0, None)
+    };
+    match h
+        .storage
+        .record_position(&first.lease_token, again)
+        .await
+        .unwrap()
+    {
+        PositionRecord::AlreadyRecorded(p) => {
+            assert_eq!((p.index, p.meta.id.as_str()), (0, m0.id.as_str()));
+            assert_eq!(
+                p.response,
+                located(None, None).response,
+                "the first record stands"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        h.storage
+            .record_position("lease_not-the-holder", position(&job_id, 1, None))
+            .await
+            .unwrap(),
+        PositionRecord::LeaseLost
+    );
+    // The lease expires and another worker rescues the job: the first holder
+    // records nothing more, the rescuer resumes after position 0.
+    h.clock.advance(LEASE + SECOND);
+    let rescuer = h.storage.claim("b", LEASE).await.unwrap().unwrap();
+    assert!(rescuer.rescued);
+    assert_eq!(
+        h.storage
+            .record_position(&first.lease_token, position(&job_id, 1, None))
+            .await
+            .unwrap(),
+        PositionRecord::LeaseLost
+    );
+    let recorded = h.storage.recorded_positions(&job_id).await.unwrap();
+    assert_eq!(
+        recorded
+            .iter()
+            .map(|p| (p.index, p.meta.id.clone()))
+            .collect::<Vec<_>>(),
+        vec![(0, m0.id.clone())]
+    );
+    let m1 = record(h, &rescuer.lease_token, position(&job_id, 1, None)).await;
+    // Two records of one position at once: one is written.
+    let (a, b) = tokio::join!(
+        h.storage
+            .record_position(&rescuer.lease_token, position(&job_id, 2, None)),
+        h.storage
+            .record_position(&rescuer.lease_token, position(&job_id, 2, None)),
+    );
+    let written = [a.unwrap(), b.unwrap()]
+        .into_iter()
+        .filter(|r| matches!(r, PositionRecord::Recorded(_)))
+        .count();
+    assert_eq!(written, 1);
+    let recorded = h.storage.recorded_positions(&job_id).await.unwrap();
+    assert_eq!(
+        recorded.iter().map(|p| p.index).collect::<Vec<_>>(),
+        vec![0, 1, 2]
+    );
+    assert_eq!(recorded[1].meta.id, m1.id);
+    // By a constraint, not by luck: the database itself refuses a second row.
+    let dup = format!(
+        "INSERT INTO results (id, created_at_us, source, job_id, position_index, outcome, request, response) \
+         VALUES ('res_dup', 0, 'job', '{job_id}', 1, 'found', '{{}}', '{{}}')"
+    );
+    let refused = match &h.raw {
+        Raw::Sqlite(pool) => sqlx::query(AssertSqlSafe(dup)).execute(pool).await.is_err(),
+        Raw::Pg(pool) => sqlx::query(AssertSqlSafe(dup)).execute(pool).await.is_err(),
+    };
+    assert!(refused, "a second row for (job, position 1) was accepted");
+    assert!(h
+        .storage
+        .recorded_positions("job_none")
+        .await
+        .unwrap()
+        .is_empty());
+}
+
 // ---------------------------------------------------------------------------
 // Worker pool
 
@@ -1771,10 +1946,45 @@ fn locate_body(c: &Value) -> Value {
 impl PositionLocator for FakeLocator {
     async fn locate_position(
         &self,
-        _job_id: &str,
+        job_id: &str,
         job_request: &Value,
         index: usize,
-    ) -> Result<Value, PositionError> {
+    ) -> PositionRun {
+        let outcome = self.run(job_request, index).await;
+        let (kind, response) = match &outcome {
+            Ok(body) => ("found", body.clone()),
+            Err(PositionError::NotFound(p)) => ("not_found", p.clone()),
+            Err(PositionError::Invalid(p)) => ("error", p.clone()),
+            Err(PositionError::Transient(_)) => {
+                return PositionRun {
+                    outcome,
+                    record: None,
+                }
+            }
+        };
+        let record = NewResult {
+            source: "job".into(),
+            job_id: Some(job_id.into()),
+            position_label: Some(format!("pos-{index}")),
+            position_index: Some(index as u32),
+            capture_id: None,
+            request: json!({"tag": job_request["tag"]}),
+            scan: None,
+            outcome: kind.into(),
+            response,
+            confidence: None,
+            engine_us: None,
+            total_us: None,
+        };
+        PositionRun {
+            outcome,
+            record: Some(record),
+        }
+    }
+}
+
+impl FakeLocator {
+    async fn run(&self, job_request: &Value, index: usize) -> Result<Value, PositionError> {
         let tag = job_request["tag"].as_str().unwrap_or_default().to_string();
         let calls = {
             let mut calls = self.calls.lock().unwrap();
@@ -2110,6 +2320,62 @@ async fn runner_loses_a_rescued_job(h: &Harness) {
     stop(p).await;
 }
 
+/// A worker killed after recording some positions (its tasks dropped, as
+/// by SIGKILL): the rescuer takes those from their records, runs only the
+/// rest, and the fused figures are those of the recorded results.
+async fn runner_resumes_a_killed_job_after_its_recorded_positions(h: &Harness) {
+    let one = JobRunnerConfig {
+        concurrency: 1,
+        ..runner_config()
+    };
+    let p = start(h, one.clone(), false);
+    let mut req = job_request(
+        "resumed",
+        &[
+            json!({"ok": [307.0, 9.0, 171.0]}),
+            json!({"ok": [303.0, 9.0, 169.0]}),
+            json!("block"),
+        ],
+    );
+    req["truth_mm"] = json!({"x": 305.0, "y": 0.0, "z": 170.0});
+    let id = enqueue(h, req).await;
+    eventually("the third position runs", || async {
+        p.locator.started.load(Ordering::SeqCst) == 1
+    })
+    .await;
+    let before = h.storage.recorded_positions(&id).await.unwrap();
+    assert_eq!(
+        before.iter().map(|r| r.index).collect::<Vec<_>>(),
+        vec![0, 1]
+    );
+    drop(p); // killed: nothing more is written, the lease is left to expire
+    let rescuer = start(h, one, true); // time is paused already
+    rescuer.locator.gate.add_permits(1);
+    h.clock.advance(LEASE + SECOND);
+    let done = wait_status(h, &id, JobStatus::Succeeded).await;
+    let calls = rescuer.locator.calls.lock().unwrap().clone();
+    assert_eq!(
+        calls,
+        HashMap::from([(("resumed".to_string(), 2), 1)]),
+        "only the unrecorded position ran again"
+    );
+    let st = settled_stats(&rescuer).await;
+    assert_eq!((st.rescues, st.positions_resumed), (1, 2));
+    let recorded = h.storage.recorded_positions(&id).await.unwrap();
+    assert_eq!(recorded.len(), 3);
+    assert_eq!(recorded[0].meta.id, before[0].meta.id);
+    let result = done.result.unwrap();
+    for (i, r) in recorded.iter().enumerate() {
+        assert_eq!(
+            result["positions"][i]["result"]["result_id"],
+            r.meta.id.as_str()
+        );
+    }
+    assert_eq!(result["fused"]["positions_used"], 3);
+    assert!(result["metrics"]["mae_mm"].as_f64().is_some(), "{result}");
+    stop(rescuer).await;
+}
+
 async fn runner_releases_at_shutdown(h: &Harness) {
     let p = start(
         h,
@@ -2318,9 +2584,7 @@ async fn sqlite_file_lives_in_the_data_dir_in_wal_mode_and_persists() {
     assert_eq!(mode, "wal");
     let meta = storage
         .put_capture(NewCapture {
-            layers: 1,
-            samples: 2,
-            body: b"{\"a\":1}".to_vec(),
+            scan: EncodedScan::encode(&scan_from(b"{\"a\":1}")),
         })
         .await
         .unwrap();
@@ -2337,8 +2601,10 @@ async fn sqlite_file_lives_in_the_data_dir_in_wal_mode_and_persists() {
         .await
         .unwrap();
     assert_eq!(
-        storage.get_capture(&meta.id).await.unwrap().unwrap().body,
-        b"{\"a\":1}"
+        decoded(&Some(
+            storage.get_capture(&meta.id).await.unwrap().unwrap().scan
+        )),
+        Some(scan_from(b"{\"a\":1}"))
     );
     assert_eq!(
         storage.get_job(&id).await.unwrap().unwrap().status,

@@ -3,7 +3,7 @@
 
 use super::dto::*;
 use crate::engine::{self, ScanLimits};
-use crate::jobs::{PositionError, PositionLocator};
+use crate::jobs::{PositionError, PositionLocator, PositionRun};
 use crate::problem::{Kind, Problem};
 use crate::storage::{Storage, StorageError};
 use serde::{Deserialize, Serialize};
@@ -168,7 +168,7 @@ impl PositionLocator for ApiLocator {
         job_id: &str,
         job_request: &serde_json::Value,
         index: usize,
-    ) -> Result<serde_json::Value, PositionError> {
+    ) -> PositionRun {
         let t0 = std::time::Instant::now();
         let out = self.locate_inner(job_request, index).await;
         // the audit trail: every locate, here one position of a job
@@ -187,7 +187,12 @@ impl PositionLocator for ApiLocator {
             ),
             Err(PositionError::NotFound(p)) => ("not_found", p.clone(), None, None),
             Err(PositionError::Invalid(p)) => ("error", p.clone(), None, None),
-            Err(PositionError::Transient(_)) => return out,
+            Err(PositionError::Transient(_)) => {
+                return PositionRun {
+                    outcome: out,
+                    record: None,
+                }
+            }
         };
         let mut request = job_request.clone();
         if let Some(o) = request.as_object_mut() {
@@ -200,7 +205,8 @@ impl PositionLocator for ApiLocator {
         let scan = if self.store_inline_scans {
             job_request["positions"][index]
                 .get("scan")
-                .map(|s| serde_json::to_vec(&serde_json::json!({"scan": s})).unwrap_or_default())
+                .and_then(|s| ScanDto::deserialize(s).ok())
+                .map(|s| crate::storage::EncodedScan::encode(&s.into()))
         } else {
             None
         };
@@ -208,6 +214,7 @@ impl PositionLocator for ApiLocator {
             source: "job".into(),
             job_id: Some(job_id.to_string()),
             position_label: label,
+            position_index: u32::try_from(index).ok(),
             capture_id,
             request,
             scan,
@@ -217,15 +224,10 @@ impl PositionLocator for ApiLocator {
             engine_us,
             total_us: Some(t0.elapsed().as_micros() as u64),
         };
-        match self.storage.put_result(new).await {
-            Ok(meta) => out.map(|mut v| {
-                v["result_id"] = serde_json::json!(meta.id);
-                v
-            }),
-            Err(e) => {
-                tracing::warn!(error = %e, "the result could not be stored");
-                out
-            }
+        // recorded by the runner, once per position
+        PositionRun {
+            outcome: out,
+            record: Some(new),
         }
     }
 }
@@ -249,12 +251,16 @@ impl ApiLocator {
                 "no such position",
             )))
         })?;
-        let (scan_dto, capture_id) = match (&pos.scan, &pos.capture_id) {
-            (Some(s), _) => (s.clone(), None),
+        let (scan, capture_id) = match (&pos.scan, &pos.capture_id) {
+            (Some(s), _) => (engine::Scan::from(s.clone()), None),
             (None, Some(id)) => match self.storage.get_capture(id).await {
                 Ok(Some(c)) => {
-                    let s: ScanDto = super::decode_json(&c.body)
-                        .map_err(|p| PositionError::Invalid(problem_value(&p)))?;
+                    let s = c.scan.decode().map_err(|e| {
+                        PositionError::Invalid(problem_value(&Problem::new(
+                            Kind::Internal,
+                            e.to_string(),
+                        )))
+                    })?;
                     (s, Some(id.clone()))
                 }
                 Ok(None) => {
@@ -278,12 +284,9 @@ impl ApiLocator {
         };
         let opts = req.options();
         let limits = self.limits;
-        let out = tokio::task::spawn_blocking(move || {
-            let scan: engine::Scan = scan_dto.into();
-            super::locate(&scan, &opts, limits)
-        })
-        .await
-        .map_err(|e| PositionError::Transient(format!("the locate task failed: {e}")))?;
+        let out = tokio::task::spawn_blocking(move || super::locate(&scan, &opts, limits))
+            .await
+            .map_err(|e| PositionError::Transient(format!("the locate task failed: {e}")))?;
         match out {
             Ok(mut r) => {
                 r.diagnostics.capture_id = capture_id;

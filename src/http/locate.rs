@@ -157,8 +157,8 @@ pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Bod
 pub struct Record {
     /// The request without its scan.
     pub request: LocateRequest,
-    /// The original body, when it carried an inline scan.
-    pub body: Option<Bytes>,
+    /// The inline scan in its stored form, when it is to be kept.
+    pub scan: Option<crate::storage::EncodedScan>,
     /// The locate slot, held until the result is recorded: what waits for
     /// the database counts against `max_concurrent_locates` too, so a slow
     /// write sheds new work (503) instead of queueing it in memory.
@@ -201,13 +201,10 @@ async fn record_result(
         source: "locate".into(),
         job_id: None,
         position_label: None,
+        position_index: None,
         capture_id: rec.request.capture_id.clone(),
         request: serde_json::to_value(&rec.request).unwrap_or_default(),
-        scan: if state.config.results_store_inline_scans {
-            rec.body.map(|b| b.to_vec())
-        } else {
-            None
-        },
+        scan: rec.scan,
         outcome: outcome.into(),
         response,
         confidence,
@@ -259,31 +256,32 @@ async fn run(
         Err(p) => return (Err(p), None),
     };
     let limits = state.config.limits.scan_limits();
-    let body_copy = bytes.clone();
+    let keep_scan = state.config.results_store_inline_scans;
     let joined = tokio::task::spawn_blocking(move || {
         // moved in: a client that goes away does not free the slot while the engine runs
         let permit = permit;
         let t = std::time::Instant::now();
         let mut req: LocateRequest = api::decode(format, &bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
-        let scan = req.scan.take();
+        let scan: Option<crate::engine::Scan> = req.scan.take().map(Into::into);
         let out =
             api::check_source_parts(scan.is_some(), req.capture_id.is_some()).and_then(|_| {
-                match scan {
-                    Some(s) => {
-                        let scan: crate::engine::Scan = s.into();
-                        api::locate(&scan, &req.options(), limits).map(|mut r| {
-                            r.diagnostics.decode_us = Some(decode_us);
-                            Some(r)
-                        })
-                    }
+                match &scan {
+                    Some(scan) => api::locate(scan, &req.options(), limits).map(|mut r| {
+                        r.diagnostics.decode_us = Some(decode_us);
+                        Some(r)
+                    }),
                     None => Ok(None),
                 }
             });
-        Ok::<_, Problem>((req, out, permit))
+        // the inline scan for the record, encoded here under the slot
+        let kept = scan
+            .filter(|_| keep_scan && req.capture_id.is_none())
+            .map(|s| crate::storage::EncodedScan::encode(&s));
+        Ok::<_, Problem>((req, out, kept, permit))
     })
     .await;
-    let (req, out, permit) = match joined {
+    let (req, out, kept, permit) = match joined {
         Ok(Ok(x)) => x,
         Ok(Err(p)) => return (Err(p), None),
         Err(e) => {
@@ -296,29 +294,16 @@ async fn run(
             )
         }
     };
-    match out {
-        Ok(Some(r)) => {
-            return (
-                Ok(r),
-                Some(Record {
-                    request: req,
-                    body: Some(body_copy),
-                    permit: Some(permit),
-                }),
-            )
-        }
-        Err(p) => {
-            let inline = req.capture_id.is_none();
-            return (
-                Err(p),
-                Some(Record {
-                    request: req,
-                    body: inline.then_some(body_copy),
-                    permit: Some(permit),
-                }),
-            );
-        }
-        Ok(None) => {}
+    // located (or refused) inline; Ok(None) is a stored capture's locate
+    if let Some(out) = out.transpose() {
+        return (
+            out,
+            Some(Record {
+                request: req,
+                scan: kept,
+                permit: Some(permit),
+            }),
+        );
     }
     // A stored capture: no slot is held while it is read.
     drop(permit);
@@ -346,10 +331,11 @@ async fn run(
     let opts = req.options();
     let joined = tokio::task::spawn_blocking(move || {
         let permit = permit;
-        let out = api::decode_json::<ScanDto>(&capture.body).and_then(|scan| {
-            let scan: crate::engine::Scan = scan.into();
-            api::locate(&scan, &opts, limits)
-        });
+        let out = capture
+            .scan
+            .decode()
+            .map_err(|e| Problem::new(Kind::Internal, e.to_string()))
+            .and_then(|scan| api::locate(&scan, &opts, limits));
         (out, permit)
     })
     .await;
@@ -371,7 +357,7 @@ async fn run(
         out,
         Some(Record {
             request: req,
-            body: None,
+            scan: None,
             permit,
         }),
     )

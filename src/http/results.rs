@@ -2,7 +2,7 @@
 
 use super::extract::{ProblemPath, ProblemQuery};
 use super::{AppState, ProblemResponse};
-use crate::api::{self, dto::*};
+use crate::api::dto::*;
 use crate::problem::{Kind, Problem};
 use axum::extract::State;
 use axum::http::header;
@@ -177,14 +177,8 @@ pub async fn result_plot(
             "nothing to draw: this result has no located port",
         ))
     })?;
-    let scan_dto: ScanDto = if let Some(body) = &r.scan {
-        let req: LocateRequest = api::decode_stored(body)?;
-        req.scan.ok_or_else(|| {
-            ProblemResponse(Problem::new(
-                Kind::Conflict,
-                "the stored request holds no scan",
-            ))
-        })?
+    let stored = if let Some(scan) = r.scan {
+        scan
     } else if let Some(cid) = &r.meta.capture_id {
         let c = st.storage.get_capture(cid).await.map_err(sp)?;
         let c = c.ok_or_else(|| {
@@ -193,7 +187,7 @@ pub async fn result_plot(
                 format!("capture {cid:?} is no longer stored"),
             ))
         })?;
-        api::decode_json(&c.body)?
+        c.scan
     } else {
         return Err(ProblemResponse(Problem::new(
             Kind::Conflict,
@@ -202,8 +196,8 @@ pub async fn result_plot(
     };
     let created = rfc3339(r.meta.created_at);
     let body = tokio::task::spawn_blocking(move || {
-        let scan: crate::engine::Scan = scan_dto.into();
-        crate::plot::result_svg(
+        let scan = stored.decode().map_err(|e| e.to_string())?;
+        Ok::<_, String>(crate::plot::result_svg(
             &scan,
             &resp,
             &crate::plot::PlotOptions {
@@ -211,10 +205,12 @@ pub async fn result_plot(
                 created_at: Some(created),
                 title: None,
             },
-        )
+        ))
     })
     .await
-    .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+    .map_err(|e| e.to_string())
+    .and_then(|svg| svg)
+    .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e)))?;
     Ok(svg(body))
 }
 

@@ -6,7 +6,9 @@ use super::{AppState, ProblemResponse};
 use crate::api::{self, dto::*, jobs::*};
 use crate::engine;
 use crate::problem::{Kind, Problem};
-use crate::storage::{CaptureDeletion, Idempotency, JobStatus, NewCapture, NewJob};
+use crate::storage::{
+    CaptureDeletion, EncodedScan, Idempotency, JobStatus, NewCapture, NewJob, StoredScan,
+};
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
@@ -19,6 +21,22 @@ type Res = Result<Response, ProblemResponse>;
 
 fn sp(e: crate::storage::StorageError) -> ProblemResponse {
     ProblemResponse(storage_problem(&e))
+}
+
+/// Encodes a scan into its stored form on a blocking thread (CPU-bound).
+pub(crate) async fn encode_scan(scan: engine::Scan) -> Result<EncodedScan, ProblemResponse> {
+    tokio::task::spawn_blocking(move || EncodedScan::encode(&scan))
+        .await
+        .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))
+}
+
+/// Decodes a stored scan on a blocking thread; a scan that cannot be read
+/// back is the service's fault (500), not the client's.
+pub(crate) async fn decode_scan(scan: StoredScan) -> Result<engine::Scan, ProblemResponse> {
+    let decoded = tokio::task::spawn_blocking(move || scan.decode())
+        .await
+        .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
+    decoded.map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -92,7 +110,7 @@ pub async fn create_capture(
     }
     let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
     let limits = st.config.limits.scan_limits();
-    let scan_dto: ScanDto = if is_csv {
+    let scan: engine::Scan = if is_csv {
         let (Some(x), Some(y), Some(yaw)) = (pose.x_mm, pose.y_mm, pose.yaw_deg) else {
             let missing = [
                 ("x_mm", pose.x_mm),
@@ -118,25 +136,19 @@ pub async fn create_capture(
             p.column = e.column.clone();
             ProblemResponse(p)
         })?;
-        let scan = engine::Scan {
+        engine::Scan {
             sensor: engine::SensorPose::new(x, y, yaw, dir.into()),
             rotations,
-        };
-        ScanDto::from(&scan)
+        }
     } else {
-        api::decode_json(&bytes)?
+        api::decode_json::<ScanDto>(&bytes)?.into()
     };
-    let scan: engine::Scan = scan_dto.clone().into();
     scan.validate(&limits)
         .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
-    let canonical = serde_json::to_vec(&scan_dto)
-        .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
     let meta = st
         .storage
         .put_capture(NewCapture {
-            layers: scan.rotations.len() as u64,
-            samples: scan.sample_count() as u64,
-            body: canonical,
+            scan: encode_scan(scan).await?,
         })
         .await
         .map_err(sp)?;
@@ -169,7 +181,8 @@ pub async fn get_capture(State(st): State<AppState>, ProblemPath(id): ProblemPat
             format!("no capture {id:?}"),
         )));
     };
-    let scan: ScanDto = api::decode_json(&c.body)?;
+    // the JSON the client sent, regenerated from the stored scan
+    let scan = ScanDto::from(&decode_scan(c.scan).await?);
     Ok(Json(CaptureOut {
         meta: c.meta.into(),
         scan,
@@ -499,8 +512,8 @@ pub async fn append_layers(
                 format!("no capture {id:?}"),
             )));
         };
-        let mut scan: ScanDto = api::decode_json(&c.body)?;
-        let dir: engine::AngleDirection = scan.sensor.angle_direction.into();
+        let mut scan = decode_scan(c.scan).await?;
+        let dir = scan.sensor.direction;
         let mut rotations = if ultra {
             let text = std::str::from_utf8(&bytes)
                 .map_err(|_| ProblemResponse(Problem::new(Kind::InvalidCapture, "not UTF-8")))?;
@@ -523,22 +536,11 @@ pub async fn append_layers(
                 "the body holds no samples",
             )));
         }
-        scan.layers.extend(rotations.drain(..).map(|r| LayerDto {
-            z_mm: r.z_mm,
-            angle_deg: r.angle_deg,
-            distance_mm: r.distance_mm,
-            quality: r.quality,
-        }));
-        let domain: engine::Scan = scan.clone().into();
-        domain
-            .validate(&st.config.limits.scan_limits())
+        scan.rotations.append(&mut rotations);
+        scan.validate(&st.config.limits.scan_limits())
             .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
-        let body = serde_json::to_vec(&scan)
-            .map_err(|e| ProblemResponse(Problem::new(Kind::Internal, e.to_string())))?;
         let new = NewCapture {
-            layers: domain.rotations.len() as u64,
-            samples: domain.sample_count() as u64,
-            body,
+            scan: encode_scan(scan).await?,
         };
         if let Some(meta) = st
             .storage

@@ -1,6 +1,9 @@
 //! Exponential backoff with full jitter.
 
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::future::Future;
+use std::sync::Mutex;
 use std::time::Duration;
 
 /// `delay(n) = uniform(0, min(cap, base * 2^(n-1)))` for the n-th retry
@@ -27,6 +30,45 @@ impl Backoff {
         let ceiling = self.ceiling(attempt).as_nanos() as u64;
         Duration::from_nanos(rng.gen_range(0..=ceiling))
     }
+}
+
+/// The seeded jitter source shared by the workers and the callback task.
+#[derive(Debug)]
+pub(crate) struct Jitter(Mutex<ChaCha8Rng>);
+
+impl Jitter {
+    pub(crate) fn new(seed: u64) -> Jitter {
+        Jitter(Mutex::new(ChaCha8Rng::seed_from_u64(seed)))
+    }
+
+    /// A full-jitter delay of the `attempt`-th retry.
+    pub(crate) fn delay(&self, backoff: &Backoff, attempt: u32) -> Duration {
+        let mut rng = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        backoff.delay(attempt, &mut *rng)
+    }
+}
+
+/// Runs a storage write, trying again a few times on a database error (a
+/// lost lease is an answer, not an error). `None` if it never worked.
+pub(crate) async fn persist<T, E, F, Fut>(what: &str, mut op: F) -> Option<T>
+where
+    E: std::fmt::Display,
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, E>>,
+{
+    let mut pause = Duration::from_millis(100);
+    for attempt in 1..=4 {
+        match op().await {
+            Ok(v) => return Some(v),
+            Err(e) if attempt < 4 => {
+                tracing::warn!(error = %e, attempt, "could not {what}; trying again");
+                tokio::time::sleep(pause).await;
+                pause *= 4;
+            }
+            Err(e) => tracing::error!(error = %e, "could not {what}"),
+        }
+    }
+    None
 }
 
 #[cfg(test)]

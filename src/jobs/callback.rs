@@ -8,9 +8,9 @@
 //! after the configured number of attempts. A crash between a job's end and
 //! its delivery only delays the callback.
 
-use super::runner::Inner;
-use super::JobStats;
-use crate::storage::{CallbackOutcome, JobRecord, JobStatus};
+use super::backoff::{persist, Jitter};
+use super::{CallbackConfig, JobStats};
+use crate::storage::{CallbackOutcome, JobRecord, JobStatus, Storage};
 use serde_json::{json, Value};
 use std::sync::Arc;
 use time::format_description::well_known::Rfc3339;
@@ -50,55 +50,64 @@ pub fn job_json(job: &JobRecord) -> Value {
     })
 }
 
-/// One delivery attempt of `job`'s callback, recorded on the job row.
-pub(crate) async fn deliver(inner: Arc<Inner>, job: JobRecord) {
-    let Some(url) = job.callback.url.clone() else {
-        return;
-    };
-    let cfg = &inner.config.callback;
-    let attempt = job.callback.attempts + 1;
-    let sent = inner
-        .http
-        .post(&url)
-        .header("x-portloc-job-id", &job.id)
-        .header("x-portloc-delivery-attempt", attempt.to_string())
-        .json(&job_json(&job))
-        .send()
-        .await;
-    let error = match sent {
-        Ok(response) if response.status().is_success() => None,
-        Ok(response) => Some(format!(
-            "the callback answered HTTP {}",
-            response.status().as_u16()
-        )),
-        Err(e) if e.is_timeout() => {
-            Some(format!("no answer within {} ms", cfg.timeout.as_millis()))
-        }
-        Err(e) => Some(format!("delivery failed: {}", e.without_url())),
-    };
-    let outcome = match error {
-        None => {
-            JobStats::bump(&inner.stats.callbacks_delivered);
-            CallbackOutcome::Delivered
-        }
-        Some(error) => {
-            JobStats::bump(&inner.stats.callback_failures);
-            tracing::warn!(attempt, %error, "callback delivery failed");
-            if attempt >= cfg.max_attempts {
-                CallbackOutcome::Failed { error }
-            } else {
-                let delay = inner.jitter(&cfg.backoff, attempt);
-                CallbackOutcome::Retry {
-                    error,
-                    next_at: inner.storage.clock().now() + delay,
+/// What delivering callbacks needs: no more of the runner than this.
+pub(crate) struct Deliverer {
+    pub(crate) storage: Arc<dyn Storage>,
+    pub(crate) http: reqwest::Client,
+    pub(crate) config: CallbackConfig,
+    pub(crate) stats: Arc<JobStats>,
+    pub(crate) jitter: Arc<Jitter>,
+}
+
+impl Deliverer {
+    /// One delivery attempt of `job`'s callback, recorded on the job row.
+    pub(crate) async fn deliver(&self, job: JobRecord) {
+        let Some(url) = job.callback.url.clone() else {
+            return;
+        };
+        let cfg = &self.config;
+        let attempt = job.callback.attempts + 1;
+        let sent = self
+            .http
+            .post(&url)
+            .header("x-portloc-job-id", &job.id)
+            .header("x-portloc-delivery-attempt", attempt.to_string())
+            .json(&job_json(&job))
+            .send()
+            .await;
+        let error = match sent {
+            Ok(response) if response.status().is_success() => None,
+            Ok(response) => Some(format!(
+                "the callback answered HTTP {}",
+                response.status().as_u16()
+            )),
+            Err(e) if e.is_timeout() => {
+                Some(format!("no answer within {} ms", cfg.timeout.as_millis()))
+            }
+            Err(e) => Some(format!("delivery failed: {}", e.without_url())),
+        };
+        let outcome = match error {
+            None => {
+                JobStats::bump(&self.stats.callbacks_delivered);
+                CallbackOutcome::Delivered
+            }
+            Some(error) => {
+                JobStats::bump(&self.stats.callback_failures);
+                tracing::warn!(attempt, %error, "callback delivery failed");
+                if attempt >= cfg.max_attempts {
+                    CallbackOutcome::Failed { error }
+                } else {
+                    let delay = self.jitter.delay(&cfg.backoff, attempt);
+                    CallbackOutcome::Retry {
+                        error,
+                        next_at: self.storage.clock().now() + delay,
+                    }
                 }
             }
-        }
-    };
-    let id = job.id.clone();
-    inner
-        .persist("record a callback attempt", || {
-            inner.storage.record_callback(&id, outcome.clone())
+        };
+        persist("record a callback attempt", || {
+            self.storage.record_callback(&job.id, outcome.clone())
         })
         .await;
+    }
 }

@@ -42,17 +42,30 @@ use std::sync::atomic::{AtomicU64, Ordering};
 /// Locates one position of a job; implemented by the HTTP/engine layer.
 #[async_trait::async_trait]
 pub trait PositionLocator: Send + Sync + 'static {
-    /// Locates one position of job `job_id`. `job_request` is the whole job request JSON, `index` the position.
-    /// Ok(body) is the locate 200 body; Err(PositionError::NotFound(problem)) is a definite
-    /// "port not found" (that position's result; NOT retried); Err(PositionError::Invalid(problem))
-    /// is a permanent input error (e.g. unknown capture id, no retry, the position records it);
-    /// Err(PositionError::Transient(msg)) is retried with backoff.
+    /// Locates one position of job `job_id`. `job_request` is the whole job
+    /// request JSON, `index` the position. The runner records the run's
+    /// [`PositionRun::record`] (once per position, while it holds the lease)
+    /// and goes on with what was recorded.
     async fn locate_position(
         &self,
         job_id: &str,
         job_request: &serde_json::Value,
         index: usize,
-    ) -> Result<serde_json::Value, PositionError>;
+    ) -> PositionRun;
+}
+
+/// How locating one position ended, and its audit record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PositionRun {
+    /// Ok(body) is the locate 200 body; Err(PositionError::NotFound(problem))
+    /// is a definite "port not found" (that position's result; NOT retried);
+    /// Err(PositionError::Invalid(problem)) is a permanent input error (e.g.
+    /// unknown capture id, no retry, the position records it);
+    /// Err(PositionError::Transient(msg)) is retried with backoff.
+    pub outcome: Result<serde_json::Value, PositionError>,
+    /// The result to record (`source` `"job"`, its `outcome` and `response`
+    /// those of `outcome`); `None` for a transient error, which records nothing.
+    pub record: Option<crate::storage::NewResult>,
 }
 
 /// Why a position has no located port.
@@ -77,6 +90,12 @@ pub struct JobStats {
     pub rescues: AtomicU64,
     /// Running jobs handed back to the queue at shutdown.
     pub released: AtomicU64,
+    /// Positions of a rescued or retried job taken from their record
+    /// instead of being run again.
+    pub positions_resumed: AtomicU64,
+    /// Positions run again whose record lost to one written before (by an
+    /// earlier holder of the job): the earlier record stands.
+    pub positions_already_recorded: AtomicU64,
     pub callbacks_delivered: AtomicU64,
     /// Failed callback delivery attempts.
     pub callback_failures: AtomicU64,
@@ -92,6 +111,8 @@ pub struct JobStatsSnapshot {
     pub retries: u64,
     pub rescues: u64,
     pub released: u64,
+    pub positions_resumed: u64,
+    pub positions_already_recorded: u64,
     pub callbacks_delivered: u64,
     pub callback_failures: u64,
 }
@@ -107,6 +128,8 @@ impl JobStats {
             retries: get(&self.retries),
             rescues: get(&self.rescues),
             released: get(&self.released),
+            positions_resumed: get(&self.positions_resumed),
+            positions_already_recorded: get(&self.positions_already_recorded),
             callbacks_delivered: get(&self.callbacks_delivered),
             callback_failures: get(&self.callback_failures),
         }

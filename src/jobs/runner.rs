@@ -1,15 +1,14 @@
 //! The worker pool.
 
-use super::callback::deliver;
+use super::backoff::{persist, Jitter};
+use super::callback::Deliverer;
 use super::result::build_result;
-use super::{problem, Backoff, JobStats, PositionError, PositionLocator};
-use crate::storage::{Claimed, JobRecord, JobStatus, Storage, StorageError};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use super::{problem, Backoff, JobStats, PositionError, PositionLocator, PositionRun};
+use crate::storage::{Claimed, JobRecord, JobStatus, PositionRecord, RecordedPosition, Storage};
 use serde_json::Value;
-use std::future::Future;
+use std::collections::BTreeMap;
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::Notify;
 use tokio::task::JoinSet;
@@ -161,18 +160,19 @@ pub struct JobRunner {
     grace: tokio::task::JoinHandle<()>,
 }
 
-pub(crate) struct Inner {
-    pub(crate) storage: Arc<dyn Storage>,
+struct Inner {
+    storage: Arc<dyn Storage>,
     locator: Arc<dyn PositionLocator>,
-    pub(crate) config: JobRunnerConfig,
-    pub(crate) stats: Arc<JobStats>,
-    pub(crate) http: reqwest::Client,
+    config: JobRunnerConfig,
+    stats: Arc<JobStats>,
+    /// Delivers callbacks; shares the stats and the jitter.
+    deliverer: Arc<Deliverer>,
     shutdown: CancellationToken,
     /// Cancelled when the grace period after shutdown is over.
     hard_stop: CancellationToken,
     wake_jobs: Arc<Notify>,
     wake_callbacks: Arc<Notify>,
-    rng: Mutex<ChaCha8Rng>,
+    jitter: Arc<Jitter>,
 }
 
 /// How executing a job's positions ended.
@@ -204,16 +204,24 @@ impl JobRunner {
             .redirect(reqwest::redirect::Policy::none())
             .user_agent(concat!("portloc/", env!("CARGO_PKG_VERSION")))
             .build()?;
-        let seed = config.rng_seed.unwrap_or_else(rand::random);
+        let jitter = Arc::new(Jitter::new(config.rng_seed.unwrap_or_else(rand::random)));
+        let stats = Arc::new(JobStats::default());
+        let deliverer = Arc::new(Deliverer {
+            storage: storage.clone(),
+            http,
+            config: config.callback.clone(),
+            stats: stats.clone(),
+            jitter: jitter.clone(),
+        });
         let inner = Arc::new(Inner {
             storage,
             locator,
-            stats: Arc::new(JobStats::default()),
-            http,
+            stats,
+            deliverer,
             hard_stop: CancellationToken::new(),
             wake_jobs: Arc::new(Notify::new()),
             wake_callbacks: Arc::new(Notify::new()),
-            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
+            jitter,
             shutdown,
             config,
         });
@@ -264,34 +272,6 @@ impl JobRunner {
 }
 
 impl Inner {
-    /// A full-jitter delay of the `attempt`-th retry.
-    pub(crate) fn jitter(&self, backoff: &Backoff, attempt: u32) -> Duration {
-        let mut rng = self.rng.lock().unwrap_or_else(|e| e.into_inner());
-        backoff.delay(attempt, &mut *rng)
-    }
-
-    /// Runs a storage write, trying again a few times on a database error
-    /// (a lost lease is an answer, not an error). `None` if it never worked.
-    pub(crate) async fn persist<T, F, Fut>(&self, what: &str, mut op: F) -> Option<T>
-    where
-        F: FnMut() -> Fut,
-        Fut: Future<Output = Result<T, StorageError>>,
-    {
-        let mut pause = Duration::from_millis(100);
-        for attempt in 1..=4 {
-            match op().await {
-                Ok(v) => return Some(v),
-                Err(e) if attempt < 4 => {
-                    tracing::warn!(error = %e, attempt, "could not {what}; trying again");
-                    tokio::time::sleep(pause).await;
-                    pause *= 4;
-                }
-                Err(e) => tracing::error!(error = %e, "could not {what}"),
-            }
-        }
-        None
-    }
-
     async fn worker(self: Arc<Self>, n: usize) {
         let owner = format!("{}-w{n}", self.config.worker_name);
         let mut tick = interval(self.config.poll_interval);
@@ -346,6 +326,9 @@ impl Inner {
             }
         } else {
             let stop_heartbeat = CancellationToken::new();
+            // a worker aborted (its runner dropped) stops heartbeating too,
+            // so its lease expires and the job is rescued
+            let _stop_on_drop = stop_heartbeat.clone().drop_guard();
             let lost = CancellationToken::new();
             let heartbeat = tokio::spawn(
                 heartbeat(
@@ -383,6 +366,22 @@ impl Inner {
                 }
             }
         };
+        // What earlier holders of this job recorded is not run again: a
+        // rescued or retried job resumes after its recorded positions.
+        let mut recorded: BTreeMap<u32, RecordedPosition> =
+            match self.storage.recorded_positions(&job.id).await {
+                Ok(r) => r.into_iter().map(|p| (p.index, p)).collect(),
+                Err(e) => {
+                    return Outcome::Retry {
+                        error: problem(
+                            "transient",
+                            "the job's recorded positions could not be read",
+                            e.to_string(),
+                        ),
+                        partial: build_result(&request, &[]),
+                    }
+                }
+            };
         let mut outcomes: Vec<Result<Value, PositionError>> = Vec::with_capacity(count);
         for index in 0..count {
             if lost.is_cancelled() {
@@ -411,6 +410,13 @@ impl Inner {
                 }
             }
             let position = tracing::info_span!("position", job_id = %job.id, index);
+            if let Some(p) = u32::try_from(index).ok().and_then(|i| recorded.remove(&i)) {
+                JobStats::bump(&self.stats.positions_resumed);
+                metrics::counter!("portloc_jobs_positions_resumed_total").increment(1);
+                position.in_scope(|| tracing::info!(result_id = %p.meta.id, "position already recorded; not run again"));
+                outcomes.push(recorded_outcome(p));
+                continue;
+            }
             let locate = {
                 let locator = self.locator.clone();
                 let request = request.clone();
@@ -421,13 +427,17 @@ impl Inner {
                 )
             };
             let abort = locate.abort_handle();
+            let _abort_on_drop = scopeguard(|| abort.abort());
             let located = tokio::select! {
                 r = locate => r,
-                _ = lost.cancelled() => { abort.abort(); return Outcome::LeaseLost; }
-                _ = self.hard_stop.cancelled() => { abort.abort(); return Outcome::Release; }
+                _ = lost.cancelled() => return Outcome::LeaseLost,
+                _ = self.hard_stop.cancelled() => return Outcome::Release,
             };
             match located {
-                Ok(Err(PositionError::Transient(message))) => {
+                Ok(PositionRun {
+                    outcome: Err(PositionError::Transient(message)),
+                    ..
+                }) => {
                     let error = serde_json::json!({
                         "type": "urn:portloc:job-error:transient",
                         "title": "a position failed transiently",
@@ -440,14 +450,47 @@ impl Inner {
                         partial: build_result(&request, &outcomes),
                     };
                 }
-                Ok(outcome) => {
+                Ok(PositionRun { outcome, record }) => {
                     let status = match &outcome {
                         Ok(_) => "found",
                         Err(PositionError::NotFound(_)) => "not_found",
                         Err(_) => "failed",
                     };
                     position.in_scope(|| tracing::info!(status, "position located"));
-                    outcomes.push(outcome)
+                    let Some(new) = record else {
+                        outcomes.push(outcome);
+                        continue;
+                    };
+                    let recorded = persist("record a position's result", || {
+                        self.storage.record_position(token, new.clone())
+                    })
+                    .instrument(position.clone())
+                    .await;
+                    match recorded {
+                        Some(PositionRecord::Recorded(meta)) => {
+                            outcomes.push(outcome.map(|mut body| {
+                                body["result_id"] = Value::String(meta.id);
+                                body
+                            }));
+                        }
+                        Some(PositionRecord::AlreadyRecorded(p)) => {
+                            // an earlier holder recorded it meanwhile: its record stands
+                            JobStats::bump(&self.stats.positions_already_recorded);
+                            position.in_scope(|| tracing::warn!(result_id = %p.meta.id, "position recorded before; keeping that record"));
+                            outcomes.push(recorded_outcome(p));
+                        }
+                        Some(PositionRecord::LeaseLost) => return Outcome::LeaseLost,
+                        None => {
+                            return Outcome::Retry {
+                                error: problem(
+                                    "transient",
+                                    "a position's result could not be recorded",
+                                    format!("position {index}: the storage failed"),
+                                ),
+                                partial: build_result(&request, &outcomes),
+                            }
+                        }
+                    }
                 }
                 Err(e) => {
                     let _in = position.enter();
@@ -478,13 +521,12 @@ impl Inner {
                         .finish(job, token, &partial, JobStatus::Cancelled)
                         .await;
                 }
-                let retry_at =
-                    self.storage.clock().now() + self.jitter(&self.config.backoff, job.attempts);
-                let status = self
-                    .persist("record a failed attempt", || {
-                        self.storage.fail_attempt(id, token, &error, Some(retry_at))
-                    })
-                    .await;
+                let retry_at = self.storage.clock().now()
+                    + self.jitter.delay(&self.config.backoff, job.attempts);
+                let status = persist("record a failed attempt", || {
+                    self.storage.fail_attempt(id, token, &error, Some(retry_at))
+                })
+                .await;
                 match status {
                     Some(Some(JobStatus::Queued)) => {
                         JobStats::bump(&self.stats.retries);
@@ -498,11 +540,10 @@ impl Inner {
                 }
             }
             Outcome::Fail { error } => {
-                match self
-                    .persist("record a failed job", || {
-                        self.storage.fail_attempt(id, token, &error, None)
-                    })
-                    .await
+                match persist("record a failed job", || {
+                    self.storage.fail_attempt(id, token, &error, None)
+                })
+                .await
                 {
                     Some(Some(_)) => self.ended(job, JobStatus::Failed),
                     Some(None) => {
@@ -511,17 +552,16 @@ impl Inner {
                     None => {}
                 }
             }
-            Outcome::Release => match self
-                .persist("release a job", || self.storage.release(id, token))
-                .await
-            {
-                Some(true) => {
-                    JobStats::bump(&self.stats.released);
-                    tracing::info!("handed an unfinished job back at shutdown");
+            Outcome::Release => {
+                match persist("release a job", || self.storage.release(id, token)).await {
+                    Some(true) => {
+                        JobStats::bump(&self.stats.released);
+                        tracing::info!("handed an unfinished job back at shutdown");
+                    }
+                    Some(false) => tracing::warn!("lost the lease before releasing the job"),
+                    None => {}
                 }
-                Some(false) => tracing::warn!("lost the lease before releasing the job"),
-                None => {}
-            },
+            }
             Outcome::LeaseLost => {
                 tracing::warn!("lost the lease; another worker has the job")
             }
@@ -529,11 +569,10 @@ impl Inner {
     }
 
     async fn finish(&self, job: &JobRecord, token: &str, result: &Value, status: JobStatus) {
-        match self
-            .persist("record a job's result", || {
-                self.storage.complete(&job.id, token, result, status)
-            })
-            .await
+        match persist("record a job's result", || {
+            self.storage.complete(&job.id, token, result, status)
+        })
+        .await
         {
             Some(true) => self.ended(job, status),
             Some(false) => {
@@ -580,7 +619,9 @@ impl Inner {
                 Ok(due) => {
                     for job in due {
                         let span = tracing::info_span!("callback", job_id = %job.id);
-                        in_flight.spawn(deliver(self.clone(), job).instrument(span));
+                        let deliverer = self.deliverer.clone();
+                        in_flight
+                            .spawn(async move { deliverer.deliver(job).await }.instrument(span));
                     }
                 }
                 Err(e) => tracing::warn!(error = %e, "could not look for due callbacks"),
@@ -592,6 +633,20 @@ impl Inner {
             _ = async { while in_flight.join_next().await.is_some() {} } => {}
             _ = self.hard_stop.cancelled() => in_flight.abort_all(),
         }
+    }
+}
+
+/// A recorded position as the outcome it recorded (a located port carries
+/// its `result_id`).
+fn recorded_outcome(p: RecordedPosition) -> Result<Value, PositionError> {
+    match p.meta.outcome.as_str() {
+        "found" => {
+            let mut body = p.response;
+            body["result_id"] = Value::String(p.meta.id);
+            Ok(body)
+        }
+        "not_found" => Err(PositionError::NotFound(p.response)),
+        _ => Err(PositionError::Invalid(p.response)),
     }
 }
 

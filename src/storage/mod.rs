@@ -13,16 +13,23 @@
 //! - times are stored as microseconds since the Unix epoch (UTC) and every
 //!   time written comes from the storage's [`Clock`];
 //! - JSON documents (job requests, results, errors) are stored as text;
+//! - scans (captures, and the inline scans results keep) are stored in the
+//!   binary, columnar, compressed form of [`EncodedScan`] (see `codec.rs`);
+//!   rows written before it hold the scan's JSON or CBOR text, and
+//!   [`StoredScan::decode`] reads both;
 //! - ids are opaque: a prefix and 128 random bits in hex (`cap_…`, `job_…`,
 //!   `res_…`); no filesystem path is ever derived from any of them;
 //! - list cursors are opaque strings encoding `(created_at, id)`.
 
+mod body;
 mod clock;
+mod codec;
 mod postgres;
 mod sql;
 mod sqlite;
 
 pub use clock::{Clock, ManualClock, SystemClock};
+pub use codec::{EncodedScan, StoredScan};
 pub use postgres::PgStorage;
 pub use sqlite::SqliteStorage;
 
@@ -82,10 +89,8 @@ pub type Result<T, E = StorageError> = std::result::Result<T, E>;
 /// A capture to store. The storage computes its sha256 and size itself.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct NewCapture {
-    pub layers: u64,
-    pub samples: u64,
-    /// The canonical JSON of the scan; opaque to the storage.
-    pub body: Vec<u8>,
+    /// The scan in its stored form (its layers and samples are counted).
+    pub scan: EncodedScan,
 }
 
 /// A stored capture's metadata.
@@ -96,16 +101,17 @@ pub struct CaptureMeta {
     pub created_at: OffsetDateTime,
     pub layers: u64,
     pub samples: u64,
-    /// Lower-case hex sha256 of the body.
+    /// Lower-case hex sha256 of the stored scan.
     pub sha256: String,
+    /// Size of the stored scan.
     pub size_bytes: u64,
 }
 
-/// A stored capture with its body.
+/// A stored capture with its scan.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Capture {
     pub meta: CaptureMeta,
-    pub body: Vec<u8>,
+    pub scan: StoredScan,
 }
 
 /// What [`Storage::delete_capture`] did.
@@ -374,12 +380,16 @@ pub struct NewResult {
     pub job_id: Option<String>,
     /// The job position's label.
     pub position_label: Option<String>,
+    /// The job position's index: required when `source` is `"job"`, absent
+    /// when it is `"locate"`. A job's position is recorded once
+    /// ([`Storage::record_position`]).
+    pub position_index: Option<u32>,
     /// The stored capture located, if it was one.
     pub capture_id: Option<String>,
     /// The request parameters, without the scan.
     pub request: serde_json::Value,
-    /// A stored copy of the inline scan JSON (optional by configuration); opaque to the storage.
-    pub scan: Option<Vec<u8>>,
+    /// The inline scan, kept when so configured.
+    pub scan: Option<EncodedScan>,
     /// `"found"`, `"not_found"` or `"error"` ([`RESULT_OUTCOMES`]).
     pub outcome: String,
     /// The locate 200 body, or the problem.
@@ -401,6 +411,7 @@ pub struct ResultMeta {
     pub source: String,
     pub job_id: Option<String>,
     pub position_label: Option<String>,
+    pub position_index: Option<u32>,
     pub capture_id: Option<String>,
     pub outcome: String,
     pub confidence: Option<f64>,
@@ -408,12 +419,34 @@ pub struct ResultMeta {
     pub total_us: Option<u64>,
 }
 
+/// The recorded result of one position of a job (what a rescuer resumes from).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedPosition {
+    pub meta: ResultMeta,
+    /// The position's index in the job request.
+    pub index: u32,
+    /// The locate 200 body, or the problem, as recorded.
+    pub response: serde_json::Value,
+}
+
+/// What [`Storage::record_position`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PositionRecord {
+    /// This call recorded the position.
+    Recorded(ResultMeta),
+    /// The position had been recorded before (by an earlier holder of the
+    /// job): that record stands and nothing was written.
+    AlreadyRecorded(RecordedPosition),
+    /// The lease token no longer holds the running job: nothing was written.
+    LeaseLost,
+}
+
 /// A stored result with its documents.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StoredResult {
     pub meta: ResultMeta,
     pub request: serde_json::Value,
-    pub scan: Option<Vec<u8>>,
+    pub scan: Option<StoredScan>,
     pub response: serde_json::Value,
 }
 
@@ -481,9 +514,18 @@ pub trait Storage: Send + Sync + 'static {
     /// Deletes a capture unless a queued or running job refers to it.
     async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion>;
 
-    /// Records a result in one statement (it exists whole or not at all),
-    /// with a new `res_…` id and the clock's time.
+    /// Records a direct locate's result (`source` `"locate"`) in one
+    /// statement (it exists whole or not at all), with a new `res_…` id and
+    /// the clock's time. A job's position goes through [`Storage::record_position`].
     async fn put_result(&self, result: NewResult) -> Result<ResultMeta>;
+    /// Records the result of one position of a job (`source` `"job"`, with
+    /// its `job_id` and `position_index`) in one statement, if `lease_token`
+    /// still holds the running job and the position has no record yet: a
+    /// position's result is unique on (job, position index) by a constraint.
+    async fn record_position(&self, lease_token: &str, result: NewResult)
+        -> Result<PositionRecord>;
+    /// The recorded positions of a job, by index.
+    async fn recorded_positions(&self, job_id: &str) -> Result<Vec<RecordedPosition>>;
     async fn get_result(&self, id: &str) -> Result<Option<StoredResult>>;
     /// Newest first; `limit` in 1..=1000; with `since`, only results created
     /// at or after it (pass the same `since` with the cursor).
@@ -735,7 +777,10 @@ pub(crate) fn verified_capture(meta: CaptureMeta, body: Vec<u8>) -> Result<Captu
             meta.id
         )));
     }
-    Ok(Capture { meta, body })
+    Ok(Capture {
+        meta,
+        scan: StoredScan::from_bytes(body),
+    })
 }
 
 /// A result validated and converted for its INSERT.
@@ -757,9 +802,13 @@ pub(crate) fn prepare_result(r: NewResult, now_us: i64) -> Result<ResultInsert> 
     if !RESULT_OUTCOMES.contains(&r.outcome.as_str()) {
         return bad(format!("unknown result outcome {:?}", r.outcome));
     }
-    match (r.source.as_str(), &r.job_id) {
-        ("job", None) => return bad("a job's result needs its job_id".into()),
-        ("locate", Some(_)) => return bad("a direct locate's result has no job_id".into()),
+    match (r.source.as_str(), &r.job_id, r.position_index) {
+        ("job", None, _) => return bad("a job's result needs its job_id".into()),
+        ("job", _, None) => return bad("a job's result needs its position_index".into()),
+        ("locate", Some(_), _) => return bad("a direct locate's result has no job_id".into()),
+        ("locate", _, Some(_)) => {
+            return bad("a direct locate's result has no position_index".into())
+        }
         _ => {}
     }
     if r.confidence.is_some_and(|c| !c.is_finite()) {
@@ -781,6 +830,7 @@ pub(crate) fn prepare_result(r: NewResult, now_us: i64) -> Result<ResultInsert> 
             source: r.source,
             job_id: r.job_id,
             position_label: r.position_label,
+            position_index: r.position_index,
             capture_id: r.capture_id,
             outcome: r.outcome,
             confidence: r.confidence,
@@ -790,7 +840,7 @@ pub(crate) fn prepare_result(r: NewResult, now_us: i64) -> Result<ResultInsert> 
         engine_us,
         total_us,
         request: r.request.to_string(),
-        scan: r.scan,
+        scan: r.scan.map(EncodedScan::into_bytes),
         response: r.response.to_string(),
     })
 }
@@ -802,6 +852,7 @@ pub(crate) struct ResultRow {
     pub source: String,
     pub job_id: Option<String>,
     pub position_label: Option<String>,
+    pub position_index: Option<i64>,
     pub capture_id: Option<String>,
     pub outcome: String,
     pub confidence: Option<f64>,
@@ -816,6 +867,10 @@ impl ResultRow {
             created_at: from_us(self.created_at_us)?,
             engine_us: opt_u64("engine_us", self.engine_us)?,
             total_us: opt_u64("total_us", self.total_us)?,
+            position_index: self
+                .position_index
+                .map(|v| to_u32("position_index", v))
+                .transpose()?,
             id: self.id,
             source: self.source,
             job_id: self.job_id,
@@ -837,7 +892,7 @@ pub(crate) fn stored_result(
     Ok(StoredResult {
         meta: row.into_meta()?,
         request: parse_json("result request", request)?,
-        scan,
+        scan: scan.map(StoredScan::from_bytes),
         response: parse_json("result response", response)?,
     })
 }
@@ -1078,6 +1133,7 @@ mod tests {
             source: "job".into(),
             job_id: Some("job_1".into()),
             position_label: Some("front".into()),
+            position_index: Some(0),
             capture_id: None,
             request: serde_json::json!({"method": "fit"}),
             scan: None,
@@ -1106,7 +1162,16 @@ mod tests {
                 ..ok.clone()
             },
             NewResult {
+                position_index: None,
+                ..ok.clone()
+            },
+            NewResult {
                 source: "locate".into(),
+                ..ok.clone()
+            },
+            NewResult {
+                source: "locate".into(),
+                job_id: None,
                 ..ok.clone()
             },
             NewResult {

@@ -5,7 +5,7 @@
 //! `UPDATE`, every `SET` expression sees the row as it was before the update
 //! on both databases; several statements below rely on that.
 
-use super::{CaptureRow, JobRow, KeyRow, ResultRow};
+use super::{CaptureRow, JobRow, KeyRow, RecordedPosition, ResultRow};
 use sqlx::{ColumnIndex, Decode, Row, Type};
 
 macro_rules! job_columns {
@@ -25,7 +25,8 @@ macro_rules! capture_columns {
 
 macro_rules! result_columns {
     () => {
-        "id, created_at_us, source, job_id, position_label, capture_id, outcome, confidence, engine_us, total_us"
+        "id, created_at_us, source, job_id, position_label, capture_id, outcome, confidence, engine_us, total_us, \
+         position_index"
     };
 }
 
@@ -83,12 +84,36 @@ pub(crate) const DELETE_CAPTURE: &str = "DELETE FROM captures WHERE id = $1";
 
 /// `$1` id, `$2` created, `$3` source, `$4` job id, `$5` position label, `$6` capture id,
 /// `$7` outcome, `$8` confidence, `$9` engine µs, `$10` total µs, `$11` request,
-/// `$12` scan, `$13` response.
+/// `$12` scan, `$13` response, `$14` position index.
 pub(crate) const INSERT_RESULT: &str = concat!(
     "INSERT INTO results (",
     result_columns!(),
     ", request, scan, response) \
-     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, $13)"
+);
+/// A job's position, as [`INSERT_RESULT`], only while the lease token `$15`
+/// holds the running job `$4`, and only if `($4, $14)` has no record yet
+/// (the unique index `results_job_position`).
+pub(crate) const RECORD_POSITION: &str = concat!(
+    "INSERT INTO results (",
+    result_columns!(),
+    ", request, scan, response) \
+     SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, $13 \
+     WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $4 AND lease_token = $15 AND status = 'running') \
+     ON CONFLICT (job_id, position_index) DO NOTHING"
+);
+/// `$1` job id, `$2` position index.
+pub(crate) const GET_POSITION: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    ", response FROM results WHERE job_id = $1 AND position_index = $2"
+);
+/// `$1` job id.
+pub(crate) const RECORDED_POSITIONS: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    ", response FROM results WHERE job_id = $1 AND position_index IS NOT NULL \
+     ORDER BY position_index"
 );
 pub(crate) const GET_RESULT: &str = concat!(
     "SELECT ",
@@ -334,5 +359,27 @@ where
         confidence: get(row, "confidence")?,
         engine_us: get(row, "engine_us")?,
         total_us: get(row, "total_us")?,
+        position_index: get(row, "position_index")?,
+    })
+}
+
+/// A row of [`GET_POSITION`] or [`RECORDED_POSITIONS`].
+pub(crate) fn recorded_position<R>(row: &R) -> super::Result<RecordedPosition>
+where
+    R: Row,
+    for<'a> &'a str: ColumnIndex<R>,
+    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    f64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
+{
+    let meta = result_row(row)?.into_meta()?;
+    let response: String = get(row, "response")?;
+    let index = meta.position_index.ok_or_else(|| {
+        super::StorageError::Corrupt(format!("result {}: no position index", meta.id))
+    })?;
+    Ok(RecordedPosition {
+        index,
+        response: super::parse_json("result response", &response)?,
+        meta,
     })
 }

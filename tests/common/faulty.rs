@@ -165,6 +165,24 @@ impl Storage for FaultyStorage {
     async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
         guarded!(self, "put_result", self.inner.put_result(result.clone()))
     }
+    async fn record_position(
+        &self,
+        lease_token: &str,
+        result: NewResult,
+    ) -> Result<PositionRecord> {
+        guarded!(
+            self,
+            "record_position",
+            self.inner.record_position(lease_token, result.clone())
+        )
+    }
+    async fn recorded_positions(&self, job_id: &str) -> Result<Vec<RecordedPosition>> {
+        guarded!(
+            self,
+            "recorded_positions",
+            self.inner.recorded_positions(job_id)
+        )
+    }
     async fn get_result(&self, id: &str) -> Result<Option<StoredResult>> {
         guarded!(self, "get_result", self.inner.get_result(id))
     }

@@ -1,0 +1,750 @@
+//! The stored form of a scan: binary, columnar, compressed, lossless.
+//!
+//! A stored scan is a header and a zstd frame:
+//!
+//! ```text
+//! offset  size  field
+//!      0     4  magic "PLSC"
+//!      4     1  version (1)
+//!      5     3  reserved (0)
+//!      8     4  CRC-32 (IEEE) of the zstd frame, little-endian
+//!     12     4  length of the payload before compression, little-endian
+//!     16     …  zstd frame (with its own content checksum) of the payload
+//! ```
+//!
+//! The payload (all little-endian):
+//! - the sensor: `x_mm`, `y_mm`, `yaw_deg` (f64), direction (u8: 0 cw, 1 ccw),
+//!   `tilt_sigma_deg`, `position_sigma_mm` (f64);
+//! - the rotation count (u32), then per rotation its `z_mm` (f64), the
+//!   lengths of its angles, distances and qualities (u32 each; `u32::MAX`
+//!   for no qualities) and the grid of its angles and of its distances (u8
+//!   each: `s` when every value is an integer multiple of 2^-s, `s <= 24`,
+//!   that round-trips exactly; `0xFF` for none);
+//! - five columns, each byte-shuffled (byte plane by byte plane): the
+//!   angles on a grid, as zigzag deltas of their integer multiples (u32,
+//!   within a rotation); the other angles, as wrapping deltas of their f64
+//!   bit patterns (u64); the distances alike, in two columns; every quality (u16).
+//!
+//! A value goes on a grid only if it comes back from it bit for bit, else
+//! its rotation's column travels as f64 bit patterns, so a decoded scan is
+//! the scan encoded bit for bit (signed zeros, NaN payloads, values off the
+//! sensor's 1/64° and 0.25 mm grids alike). The A1's quantised values make
+//! small deltas, which the shuffle lines up for zstd.
+//!
+//! A stored scan that is not of this form is the version 0 form written
+//! before it: the JSON (or CBOR) text of the scan, or of a request holding
+//! it under `scan`. [`StoredScan::decode`] reads both.
+
+use super::StorageError;
+use crate::engine::{AngleDirection, Rotation, Scan, SensorPose};
+
+/// The first bytes of every stored scan of this form.
+pub const MAGIC: &[u8; 4] = b"PLSC";
+/// The version this build writes.
+pub const VERSION: u8 = 1;
+const HEADER_LEN: usize = 16;
+/// zstd's level: the fast end, as a scan is encoded in the request path.
+const LEVEL: i32 = 3;
+/// No quality column in a rotation.
+const NO_QUALITY: u32 = u32::MAX;
+/// A rotation's column off any grid: f64 bit patterns.
+const NO_GRID: u8 = 0xFF;
+/// The finest grid tried: 2^-24.
+const MAX_GRID: u8 = 24;
+
+/// A scan in its stored form, made by [`EncodedScan::encode`].
+#[derive(Clone, PartialEq, Eq)]
+pub struct EncodedScan {
+    bytes: Vec<u8>,
+    layers: u64,
+    samples: u64,
+}
+
+impl std::fmt::Debug for EncodedScan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EncodedScan")
+            .field("bytes", &self.bytes.len())
+            .field("layers", &self.layers)
+            .field("samples", &self.samples)
+            .finish()
+    }
+}
+
+impl EncodedScan {
+    /// Encodes `scan` (any scan: the encoding does not validate).
+    pub fn encode(scan: &Scan) -> EncodedScan {
+        let payload = payload(scan);
+        let frame = compress(&payload);
+        let mut bytes = Vec::with_capacity(HEADER_LEN + frame.len());
+        bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&[VERSION, 0, 0, 0]);
+        bytes.extend_from_slice(&crc32fast::hash(&frame).to_le_bytes());
+        bytes.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&frame);
+        EncodedScan {
+            bytes,
+            layers: scan.rotations.len() as u64,
+            samples: scan.sample_count() as u64,
+        }
+    }
+
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.bytes
+    }
+
+    pub fn into_bytes(self) -> Vec<u8> {
+        self.bytes
+    }
+
+    /// Rotations of the scan.
+    pub fn layers(&self) -> u64 {
+        self.layers
+    }
+
+    /// Samples of the scan.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+}
+
+/// A scan as read back from storage, in whichever form it was written.
+#[derive(Clone, PartialEq, Eq)]
+pub struct StoredScan(Vec<u8>);
+
+impl std::fmt::Debug for StoredScan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "StoredScan({} bytes, v{})", self.0.len(), self.version())
+    }
+}
+
+impl StoredScan {
+    pub fn from_bytes(bytes: Vec<u8>) -> StoredScan {
+        StoredScan(bytes)
+    }
+
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.0
+    }
+
+    /// The form's version: 0 for the JSON or CBOR text written before the codec.
+    pub fn version(&self) -> u8 {
+        if self.0.starts_with(MAGIC) && self.0.len() > 4 {
+            self.0[4]
+        } else {
+            0
+        }
+    }
+
+    /// The scan, from either form. CPU-bound (milliseconds for a large
+    /// scan): call it on a blocking thread.
+    pub fn decode(&self) -> Result<Scan, StorageError> {
+        if self.0.starts_with(MAGIC) {
+            decode_v1(&self.0)
+        } else {
+            legacy::decode(&self.0)
+        }
+    }
+}
+
+impl From<EncodedScan> for StoredScan {
+    fn from(e: EncodedScan) -> StoredScan {
+        StoredScan(e.bytes)
+    }
+}
+
+fn corrupt(what: impl Into<String>) -> StorageError {
+    StorageError::Corrupt(format!("stored scan: {}", what.into()))
+}
+
+fn compress(payload: &[u8]) -> Vec<u8> {
+    let mut c = zstd::bulk::Compressor::new(LEVEL).expect("zstd accepts its own level");
+    c.include_checksum(true)
+        .expect("zstd takes the checksum flag");
+    c.compress(payload)
+        .expect("zstd compresses into a buffer of its bound")
+}
+
+fn payload(scan: &Scan) -> Vec<u8> {
+    let samples = scan.sample_count();
+    let mut out = Vec::with_capacity(64 + scan.rotations.len() * 22 + samples * 18);
+    let s = &scan.sensor;
+    for v in [s.x_mm, s.y_mm, s.yaw_deg] {
+        out.extend_from_slice(&v.to_bits().to_le_bytes());
+    }
+    out.push(match s.direction {
+        AngleDirection::Cw => 0,
+        AngleDirection::Ccw => 1,
+    });
+    for v in [s.tilt_sigma_deg, s.position_sigma_mm] {
+        out.extend_from_slice(&v.to_bits().to_le_bytes());
+    }
+    out.extend_from_slice(&(scan.rotations.len() as u32).to_le_bytes());
+    let grids: Vec<(u8, u8)> = scan
+        .rotations
+        .iter()
+        .map(|r| (grid(&r.angle_deg), grid(&r.distance_mm)))
+        .collect();
+    for (r, &(ga, gd)) in scan.rotations.iter().zip(&grids) {
+        out.extend_from_slice(&r.z_mm.to_bits().to_le_bytes());
+        out.extend_from_slice(&(r.angle_deg.len() as u32).to_le_bytes());
+        out.extend_from_slice(&(r.distance_mm.len() as u32).to_le_bytes());
+        let q = r.quality.as_ref().map_or(NO_QUALITY, |q| q.len() as u32);
+        out.extend_from_slice(&q.to_le_bytes());
+        out.extend_from_slice(&[ga, gd]);
+    }
+    let angles: Vec<(&[f64], u8)> = scan
+        .rotations
+        .iter()
+        .zip(&grids)
+        .map(|(r, g)| (&r.angle_deg[..], g.0))
+        .collect();
+    let distances: Vec<(&[f64], u8)> = scan
+        .rotations
+        .iter()
+        .zip(&grids)
+        .map(|(r, g)| (&r.distance_mm[..], g.1))
+        .collect();
+    for column in [angles, distances] {
+        let gridded: Vec<[u8; 4]> = column
+            .iter()
+            .filter(|&&(_, g)| g != NO_GRID)
+            .flat_map(|&(a, g)| on_grid(a, g))
+            .collect();
+        shuffle(&mut out, gridded.iter().copied(), gridded.len());
+        let raw: Vec<[u8; 8]> = column
+            .iter()
+            .filter(|&&(_, g)| g == NO_GRID)
+            .flat_map(|&(a, _)| bit_deltas(a))
+            .collect();
+        shuffle(&mut out, raw.iter().copied(), raw.len());
+    }
+    let qualities: Vec<u16> = scan
+        .rotations
+        .iter()
+        .filter_map(|r| r.quality.as_deref())
+        .flatten()
+        .copied()
+        .collect();
+    shuffle(
+        &mut out,
+        qualities.iter().map(|q| q.to_le_bytes()),
+        qualities.len(),
+    );
+    out
+}
+
+/// The coarsest grid 2^-s every value of `values` lies on, exactly and as
+/// an i32 multiple (a negative zero, a NaN or an infinity lies on none).
+fn grid(values: &[f64]) -> u8 {
+    let mut s = 0u8;
+    for &v in values {
+        if v == 0.0 && v.is_sign_positive() {
+            continue;
+        }
+        if !v.is_normal() {
+            return NO_GRID;
+        }
+        let bits = v.to_bits();
+        let exp = ((bits >> 52) & 0x7ff) as i32 - 1075; // v = m * 2^exp, m the 53-bit significand
+        let m = (bits & ((1 << 52) - 1)) | (1 << 52);
+        let need = -(exp + m.trailing_zeros() as i32);
+        if need > i32::from(MAX_GRID) {
+            return NO_GRID;
+        }
+        s = s.max(need.max(0) as u8);
+    }
+    let fits = values
+        .iter()
+        .all(|&v| (v * f64::from(1u32 << s)).abs() < f64::from(i32::MAX));
+    if fits {
+        s
+    } else {
+        NO_GRID
+    }
+}
+
+/// Zigzag deltas of the integer multiples of 2^-s.
+fn on_grid(values: &[f64], s: u8) -> impl Iterator<Item = [u8; 4]> + '_ {
+    let scale = f64::from(1u32 << s);
+    values.iter().scan(0i32, move |prev, v| {
+        let k = (v * scale) as i32;
+        let d = k.wrapping_sub(*prev);
+        *prev = k;
+        Some((((d << 1) ^ (d >> 31)) as u32).to_le_bytes())
+    })
+}
+
+/// Wrapping deltas of the f64 bit patterns.
+fn bit_deltas(values: &[f64]) -> impl Iterator<Item = [u8; 8]> + '_ {
+    values.iter().scan(0u64, |prev, v| {
+        let bits = v.to_bits();
+        let d = bits.wrapping_sub(*prev);
+        *prev = bits;
+        Some(d.to_le_bytes())
+    })
+}
+
+/// Appends `n` values of `W` bytes each, byte plane by byte plane.
+fn shuffle<const W: usize>(out: &mut Vec<u8>, values: impl Iterator<Item = [u8; W]>, n: usize) {
+    let start = out.len();
+    out.resize(start + n * W, 0);
+    let planes = &mut out[start..];
+    for (i, bytes) in values.enumerate() {
+        for (b, byte) in bytes.into_iter().enumerate() {
+            planes[b * n + i] = byte;
+        }
+    }
+}
+
+/// Reads the payload front to back; every length is checked against what is left.
+struct Reader<'a> {
+    buf: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], StorageError> {
+        if self.buf.len() < n {
+            return Err(corrupt("the payload ends early"));
+        }
+        let (head, rest) = self.buf.split_at(n);
+        self.buf = rest;
+        Ok(head)
+    }
+
+    fn array<const W: usize>(&mut self) -> Result<[u8; W], StorageError> {
+        let mut a = [0u8; W];
+        a.copy_from_slice(self.take(W)?);
+        Ok(a)
+    }
+
+    fn f64(&mut self) -> Result<f64, StorageError> {
+        Ok(f64::from_bits(u64::from_le_bytes(self.array()?)))
+    }
+
+    fn u32(&mut self) -> Result<u32, StorageError> {
+        Ok(u32::from_le_bytes(self.array()?))
+    }
+
+    /// `n` values of `W` bytes, un-shuffled.
+    fn unshuffle<const W: usize>(&mut self, n: usize) -> Result<Vec<[u8; W]>, StorageError> {
+        let len = n
+            .checked_mul(W)
+            .ok_or_else(|| corrupt("a column is too long"))?;
+        let planes = self.take(len)?;
+        Ok((0..n)
+            .map(|i| std::array::from_fn(|b| planes[b * n + i]))
+            .collect())
+    }
+}
+
+fn decode_v1(bytes: &[u8]) -> Result<Scan, StorageError> {
+    if bytes.len() < HEADER_LEN {
+        return Err(corrupt("the header is cut short"));
+    }
+    if bytes[4] != VERSION {
+        return Err(corrupt(format!(
+            "version {} is not known to this build (it reads 0 and {VERSION})",
+            bytes[4]
+        )));
+    }
+    let word = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+    let (crc, raw_len) = (word(8), word(12) as usize);
+    let frame = &bytes[HEADER_LEN..];
+    if crc32fast::hash(frame) != crc {
+        return Err(corrupt("the checksum does not match"));
+    }
+    let payload =
+        zstd::bulk::decompress(frame, raw_len).map_err(|e| corrupt(format!("zstd: {e}")))?;
+    if payload.len() != raw_len {
+        return Err(corrupt("the payload's length does not match its header"));
+    }
+    let mut r = Reader { buf: &payload };
+    let (x_mm, y_mm, yaw_deg) = (r.f64()?, r.f64()?, r.f64()?);
+    let direction = match r.take(1)?[0] {
+        0 => AngleDirection::Cw,
+        1 => AngleDirection::Ccw,
+        d => return Err(corrupt(format!("angle direction {d}"))),
+    };
+    let sensor = SensorPose {
+        x_mm,
+        y_mm,
+        yaw_deg,
+        direction,
+        tilt_sigma_deg: r.f64()?,
+        position_sigma_mm: r.f64()?,
+    };
+    let count = r.u32()? as usize;
+    // each rotation's header is 22 bytes: a count past the payload is corrupt
+    if count > r.buf.len() / 22 {
+        return Err(corrupt("more rotations than the payload holds"));
+    }
+    let mut heads = Vec::with_capacity(count);
+    for _ in 0..count {
+        let (z_mm, na, nd, nq) = (r.f64()?, r.u32()? as usize, r.u32()? as usize, r.u32()?);
+        let g = r.array::<2>()?;
+        if g.iter().any(|&g| g > MAX_GRID && g != NO_GRID) {
+            return Err(corrupt(format!("grid {g:?}")));
+        }
+        heads.push(Head {
+            z_mm,
+            angles: (na, g[0]),
+            distances: (nd, g[1]),
+            qualities: nq,
+        });
+    }
+    let total = |f: &dyn Fn(&Head) -> usize| heads.iter().map(f).sum::<usize>();
+    let on = |(n, g): (usize, u8)| if g == NO_GRID { 0 } else { n };
+    let off = |(n, g): (usize, u8)| if g == NO_GRID { n } else { 0 };
+    let angles_on = r.unshuffle::<4>(total(&|h| on(h.angles)))?;
+    let angles_off = r.unshuffle::<8>(total(&|h| off(h.angles)))?;
+    let distances_on = r.unshuffle::<4>(total(&|h| on(h.distances)))?;
+    let distances_off = r.unshuffle::<8>(total(&|h| off(h.distances)))?;
+    let n_quality = total(&|h| {
+        if h.qualities == NO_QUALITY {
+            0
+        } else {
+            h.qualities as usize
+        }
+    });
+    let qualities = r.unshuffle::<2>(n_quality)?;
+    if !r.buf.is_empty() {
+        return Err(corrupt("bytes left after the columns"));
+    }
+    let mut angles = Column::new(&angles_on, &angles_off);
+    let mut distances = Column::new(&distances_on, &distances_off);
+    let mut q = qualities.iter();
+    let rotations = heads
+        .iter()
+        .map(|h| Rotation {
+            z_mm: h.z_mm,
+            angle_deg: angles.take(h.angles),
+            distance_mm: distances.take(h.distances),
+            quality: (h.qualities != NO_QUALITY).then(|| {
+                q.by_ref()
+                    .take(h.qualities as usize)
+                    .map(|b| u16::from_le_bytes(*b))
+                    .collect()
+            }),
+        })
+        .collect();
+    Ok(Scan { sensor, rotations })
+}
+
+/// A rotation's header as read.
+struct Head {
+    z_mm: f64,
+    /// (count, grid)
+    angles: (usize, u8),
+    distances: (usize, u8),
+    qualities: u32,
+}
+
+/// A decoded column: the values on grids and the others, taken rotation by rotation.
+struct Column<'a> {
+    on: std::slice::Iter<'a, [u8; 4]>,
+    off: std::slice::Iter<'a, [u8; 8]>,
+}
+
+impl<'a> Column<'a> {
+    fn new(on: &'a [[u8; 4]], off: &'a [[u8; 8]]) -> Self {
+        Column {
+            on: on.iter(),
+            off: off.iter(),
+        }
+    }
+
+    /// The next rotation's `n` values on grid `g`.
+    fn take(&mut self, (n, g): (usize, u8)) -> Vec<f64> {
+        if g == NO_GRID {
+            let mut prev = 0u64;
+            return self
+                .off
+                .by_ref()
+                .take(n)
+                .map(|b| {
+                    prev = prev.wrapping_add(u64::from_le_bytes(*b));
+                    f64::from_bits(prev)
+                })
+                .collect();
+        }
+        let step = 1.0 / f64::from(1u32 << g);
+        let mut k = 0i32;
+        self.on
+            .by_ref()
+            .take(n)
+            .map(|b| {
+                let z = u32::from_le_bytes(*b);
+                k = k.wrapping_add(((z >> 1) as i32) ^ -((z & 1) as i32));
+                f64::from(k) * step
+            })
+            .collect()
+    }
+}
+
+/// The version 0 form: the JSON or CBOR text a scan was stored as before
+/// the codec (a capture's scan, or a request with the scan under `scan`),
+/// read through an untyped document so that numbers of any width or kind
+/// read as they did.
+mod legacy {
+    use super::{corrupt, StorageError};
+    use crate::engine::{AngleDirection, Rotation, Scan, SensorPose};
+    use serde_json::Value;
+
+    pub(super) fn decode(bytes: &[u8]) -> Result<Scan, StorageError> {
+        let doc: Value = match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+            // a CBOR map (major type 5); JSON starts with `{`
+            Some(b) if b >> 5 == 5 => {
+                let mut de = minicbor_serde::Deserializer::new(bytes);
+                serde::Deserialize::deserialize(&mut de)
+                    .map_err(|e| corrupt(format!("version 0 CBOR: {e}")))?
+            }
+            _ => serde_json::from_slice(bytes)
+                .map_err(|e| corrupt(format!("version 0 JSON: {e}")))?,
+        };
+        let scan = doc.get("scan").unwrap_or(&doc);
+        scan_of(scan).ok_or_else(|| corrupt("version 0: not a scan"))
+    }
+
+    fn num(v: &Value) -> Option<f64> {
+        v.as_f64()
+    }
+
+    fn nums(v: &Value, null_is_zero: bool) -> Option<Vec<f64>> {
+        v.as_array()?
+            .iter()
+            .map(|x| match x {
+                Value::Null if null_is_zero => Some(0.0),
+                x => num(x),
+            })
+            .collect()
+    }
+
+    fn scan_of(v: &Value) -> Option<Scan> {
+        let s = v.get("sensor")?;
+        let direction = match s.get("angle_direction").and_then(Value::as_str) {
+            None | Some("cw") => AngleDirection::Cw,
+            Some("ccw") => AngleDirection::Ccw,
+            Some(_) => return None,
+        };
+        let mut sensor = SensorPose::new(
+            num(s.get("x_mm")?)?,
+            num(s.get("y_mm")?)?,
+            num(s.get("yaw_deg")?)?,
+            direction,
+        );
+        if let Some(t) = s.get("tilt_sigma_deg").filter(|t| !t.is_null()) {
+            sensor.tilt_sigma_deg = num(t)?;
+        }
+        if let Some(p) = s.get("position_sigma_mm").filter(|p| !p.is_null()) {
+            sensor.position_sigma_mm = num(p)?;
+        }
+        let rotations = v
+            .get("layers")?
+            .as_array()?
+            .iter()
+            .map(|l| {
+                Some(Rotation {
+                    z_mm: num(l.get("z_mm")?)?,
+                    angle_deg: nums(l.get("angle_deg")?, false)?,
+                    distance_mm: nums(l.get("distance_mm")?, true)?,
+                    quality: match l.get("quality") {
+                        None | Some(Value::Null) => None,
+                        Some(q) => Some(
+                            q.as_array()?
+                                .iter()
+                                .map(|x| x.as_u64().and_then(|x| u16::try_from(x).ok()))
+                                .collect::<Option<Vec<u16>>>()?,
+                        ),
+                    },
+                })
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(Scan { sensor, rotations })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn bits(s: &Scan) -> Vec<u64> {
+        let p = &s.sensor;
+        let mut v = vec![
+            p.x_mm.to_bits(),
+            p.y_mm.to_bits(),
+            p.yaw_deg.to_bits(),
+            p.tilt_sigma_deg.to_bits(),
+            p.position_sigma_mm.to_bits(),
+            p.direction as u64,
+        ];
+        for r in &s.rotations {
+            v.push(r.z_mm.to_bits());
+            v.push(r.angle_deg.len() as u64);
+            v.extend(r.angle_deg.iter().map(|a| a.to_bits()));
+            v.push(r.distance_mm.len() as u64);
+            v.extend(r.distance_mm.iter().map(|a| a.to_bits()));
+            match &r.quality {
+                None => v.push(u64::MAX),
+                Some(q) => {
+                    v.push(q.len() as u64);
+                    v.extend(q.iter().map(|&x| u64::from(x)));
+                }
+            }
+        }
+        v
+    }
+
+    /// Any f64, with the A1's grids and the awkward values over-represented.
+    fn value() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            (0u32..23040).prop_map(|k| f64::from(k) / 64.0),
+            (0u32..48000).prop_map(|k| f64::from(k) * 0.25),
+            any::<f64>(),
+            Just(0.0),
+            Just(-0.0),
+            Just(f64::NAN),
+            Just(f64::INFINITY),
+            Just(f64::MIN_POSITIVE / 2.0),
+        ]
+    }
+
+    /// Values on one of the A1's grids (1/64°, 0.25 mm), negative ones too.
+    fn on_grid() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            (-23040i32..23040).prop_map(|k| f64::from(k) / 64.0),
+            (0i32..48000).prop_map(|k| f64::from(k) * 0.25),
+        ]
+    }
+
+    /// A column: any values, or all on a grid (the compact path).
+    fn column(n: usize) -> impl Strategy<Value = Vec<f64>> {
+        prop_oneof![
+            prop::collection::vec(value(), n),
+            prop::collection::vec(on_grid(), n),
+        ]
+    }
+
+    fn rotation() -> impl Strategy<Value = Rotation> {
+        (0usize..40).prop_flat_map(|n| {
+            (
+                value(),
+                column(n),
+                (n..n + 2).prop_flat_map(column),
+                prop::option::of(prop::collection::vec(any::<u16>(), n)),
+            )
+                .prop_map(|(z_mm, angle_deg, distance_mm, quality)| Rotation {
+                    z_mm,
+                    angle_deg,
+                    distance_mm,
+                    quality,
+                })
+        })
+    }
+
+    fn scan() -> impl Strategy<Value = Scan> {
+        (
+            value(),
+            value(),
+            value(),
+            any::<bool>(),
+            value(),
+            value(),
+            prop::collection::vec(rotation(), 0..6),
+        )
+            .prop_map(|(x, y, yaw, ccw, tilt, pos, rotations)| Scan {
+                sensor: SensorPose {
+                    x_mm: x,
+                    y_mm: y,
+                    yaw_deg: yaw,
+                    direction: if ccw {
+                        AngleDirection::Ccw
+                    } else {
+                        AngleDirection::Cw
+                    },
+                    tilt_sigma_deg: tilt,
+                    position_sigma_mm: pos,
+                },
+                rotations,
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn round_trips_bit_for_bit(s in scan()) {
+            let e = EncodedScan::encode(&s);
+            prop_assert_eq!(e.layers(), s.rotations.len() as u64);
+            let back = StoredScan::from(e).decode().unwrap();
+            prop_assert_eq!(bits(&back), bits(&s));
+        }
+
+        #[test]
+        fn damage_is_an_error_never_a_panic(s in scan(), at in any::<prop::sample::Index>(), flip in 1u8..=255) {
+            let mut bytes = EncodedScan::encode(&s).into_bytes();
+            let i = at.index(bytes.len());
+            bytes[i] ^= flip;
+            // the magic, the version and every checksum are checked
+            match StoredScan::from_bytes(bytes).decode() {
+                Ok(back) => prop_assert!(i < 4 || bits(&back) == bits(&s), "damage at {} went unnoticed", i),
+                Err(StorageError::Corrupt(_)) => {}
+                Err(e) => prop_assert!(false, "{}", e),
+            }
+        }
+
+        #[test]
+        fn truncation_is_an_error(s in scan(), keep in any::<prop::sample::Index>()) {
+            let bytes = EncodedScan::encode(&s).into_bytes();
+            let cut = keep.index(bytes.len());
+            prop_assert!(StoredScan::from_bytes(bytes[..cut].to_vec()).decode().is_err());
+        }
+    }
+
+    #[test]
+    fn header_names_magic_and_version() {
+        let s = Scan {
+            sensor: SensorPose::new(1.0, 2.0, 90.0, AngleDirection::Cw),
+            rotations: vec![],
+        };
+        let e = EncodedScan::encode(&s);
+        assert_eq!(&e.as_bytes()[..5], b"PLSC\x01");
+        let mut future = e.into_bytes();
+        future[4] = 2;
+        let err = StoredScan::from_bytes(future).decode().unwrap_err();
+        assert!(err.to_string().contains("version 2"), "{err}");
+    }
+
+    #[test]
+    fn version_0_json_and_cbor_read_as_before() {
+        let json = br#"{"sensor":{"x_mm":1,"y_mm":-2.5,"yaw_deg":90,"angle_direction":"ccw","tilt_sigma_deg":0.1},
+            "layers":[{"z_mm":300,"angle_deg":[0.015625,1],"distance_mm":[null,512.25],"quality":[0,47]}]}"#;
+        let s = StoredScan::from_bytes(json.to_vec()).decode().unwrap();
+        assert_eq!(s.sensor.direction, AngleDirection::Ccw);
+        assert_eq!(
+            (s.sensor.x_mm, s.sensor.y_mm, s.sensor.tilt_sigma_deg),
+            (1.0, -2.5, 0.1)
+        );
+        assert_eq!(
+            s.sensor.position_sigma_mm,
+            SensorPose::DEFAULT_POSITION_SIGMA_MM
+        );
+        assert_eq!(s.rotations[0].distance_mm, vec![0.0, 512.25]);
+        assert_eq!(s.rotations[0].quality, Some(vec![0, 47]));
+        // a locate request's body holds the scan under "scan"
+        let v: serde_json::Value = serde_json::from_slice(json).unwrap();
+        let req = serde_json::json!({"scan": v, "method": "fit"});
+        let from_req = StoredScan::from_bytes(req.to_string().into_bytes())
+            .decode()
+            .unwrap();
+        assert_eq!(bits(&from_req), bits(&s));
+        let mut cbor = Vec::new();
+        ciborium::into_writer(&req, &mut cbor).unwrap();
+        assert_eq!(StoredScan::from_bytes(cbor.clone()).version(), 0);
+        assert_eq!(
+            bits(&StoredScan::from_bytes(cbor).decode().unwrap()),
+            bits(&s)
+        );
+        assert!(StoredScan::from_bytes(b"{\"scan\":1}".to_vec())
+            .decode()
+            .is_err());
+    }
+}
