@@ -1,5 +1,8 @@
-//! Crash tests with the real binary: submit 50 jobs, SIGKILL the service
-//! mid-run, restart it; every job ends succeeded, exactly once.
+//! Crash tests with the real binary: submit jobs of three positions, SIGKILL
+//! the service mid-run, restart it; every job ends succeeded, exactly once,
+//! and no position has two recorded results (a rescued job resumes after
+//! its recorded positions). `bench/crash-soak` runs the same at full size
+//! (1,000 jobs, two replicas, three SIGKILLs).
 
 mod common;
 use common::*;
@@ -65,6 +68,9 @@ async fn statuses(client: &reqwest::Client, base: &str, ids: &[String]) -> Vec<V
     out
 }
 
+/// Positions per job.
+const POSITIONS: usize = 3;
+
 async fn submit(client: &reqwest::Client, base: &str, n: usize) -> Vec<String> {
     let scan: Value =
         serde_json::from_slice::<Value>(&fixture("paper-front-s2")).unwrap()["scan"].clone();
@@ -80,7 +86,10 @@ async fn submit(client: &reqwest::Client, base: &str, n: usize) -> Vec<String> {
     let cap = cap["id"].as_str().unwrap().to_string();
     let mut ids = Vec::new();
     for i in 0..n {
-        let job = json!({"positions": [{"label": format!("p{i}"), "capture_id": cap}],
+        let positions: Vec<Value> = (0..POSITIONS)
+            .map(|k| json!({"label": format!("p{i}-{k}"), "capture_id": cap}))
+            .collect();
+        let job = json!({"positions": positions,
                          "port": {"window_deg": [152, 208], "radius_mm": 20.0}, "reference": {"window_deg": [170, 190]}});
         let r = client
             .post(format!("{base}/v1/jobs"))
@@ -117,14 +126,77 @@ async fn wait_all_done(client: &reqwest::Client, base: &str, ids: &[String]) -> 
     }
 }
 
-fn check_exactly_once(jobs: &[Value]) {
+/// Every job succeeded with one result per position, and the recorded
+/// results (`GET /v1/results`) hold each position of each job once, the
+/// one its job reports. Returns the number of positions with two results.
+async fn check_exactly_once(client: &reqwest::Client, base: &str, jobs: &[Value]) -> usize {
+    let mut recorded: std::collections::HashMap<(String, String), Vec<String>> =
+        std::collections::HashMap::new();
+    let mut cursor: Option<String> = None;
+    loop {
+        let mut url = format!("{base}/v1/results?limit=1000");
+        if let Some(c) = &cursor {
+            url.push_str(&format!("&cursor={c}"));
+        }
+        let page: Value = client.get(url).send().await.unwrap().json().await.unwrap();
+        for r in page["items"].as_array().unwrap() {
+            if let (Some(job), Some(label)) = (r["job_id"].as_str(), r["position_label"].as_str()) {
+                let id = r["id"].as_str().unwrap().to_string();
+                recorded
+                    .entry((job.to_string(), label.to_string()))
+                    .or_default()
+                    .push(id);
+            }
+        }
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    let doubled = recorded.values().filter(|ids| ids.len() > 1).count();
     for j in jobs {
         assert_eq!(j["status"], "succeeded", "{j}");
         let p = j["positions"].as_array().unwrap();
-        assert_eq!(p.len(), 1, "one result per position: {j}");
-        assert_eq!(p[0]["status"], "succeeded");
+        assert_eq!(p.len(), POSITIONS, "one result per position: {j}");
+        for pos in p {
+            assert_eq!(pos["status"], "succeeded");
+            let key = (
+                j["id"].as_str().unwrap().to_string(),
+                pos["label"].as_str().unwrap().to_string(),
+            );
+            let ids = recorded
+                .get(&key)
+                .unwrap_or_else(|| panic!("{key:?} has no result"));
+            assert_eq!(
+                ids.first().map(String::as_str),
+                pos["result"]["result_id"].as_str(),
+                "the job reports its recorded result: {key:?}"
+            );
+        }
         assert!(j["finished_at"].is_string());
     }
+    assert_eq!(doubled, 0, "positions with two results");
+    doubled
+}
+
+/// `portloc_jobs_positions_resumed_total` of one process.
+async fn resumed(client: &reqwest::Client, base: &str) -> u64 {
+    let text = client
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| {
+            l.strip_prefix("portloc_jobs_positions_resumed_total ")?
+                .trim()
+                .parse()
+                .ok()
+        })
+        .unwrap_or(0)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -155,12 +227,17 @@ async fn sqlite_sigkill_mid_run_then_restart() {
     let mut child = start(port, dir.path(), None);
     wait_healthy(&client, &base).await;
     let jobs = wait_all_done(&client, &base, &ids).await;
-    check_exactly_once(&jobs);
+    let doubled = check_exactly_once(&client, &base, &jobs).await;
     let rescued = jobs
         .iter()
         .filter(|j| j["attempts"].as_u64().unwrap_or(0) > 1)
         .count();
-    println!("sqlite: 50 jobs succeeded after SIGKILL and restart; {rescued} were run again after their lease expired");
+    println!(
+        "sqlite: 50 jobs of {POSITIONS} positions succeeded after SIGKILL and restart; \
+         {rescued} were rescued after their lease expired, {} positions resumed from their \
+         records, {doubled} positions with two results",
+        resumed(&client, &base).await
+    );
     child.kill().unwrap();
     child.wait().unwrap();
 }
@@ -195,7 +272,7 @@ async fn drop_schema(schema: &str) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn postgres_two_processes_one_killed_then_200_jobs_shared() {
+async fn postgres_two_processes_one_killed_then_100_jobs_shared() {
     let (url, schema) = pg_schema().await;
     let dirs = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let (pa, pb) = (free_port(), free_port());
@@ -223,15 +300,19 @@ async fn postgres_two_processes_one_killed_then_200_jobs_shared() {
     ca.kill().unwrap(); // SIGKILL one of the two
     ca.wait().unwrap();
     let jobs = wait_all_done(&client, &b, &ids).await;
-    check_exactly_once(&jobs);
-    println!("postgres: 50 jobs succeeded after one of two processes was SIGKILLed");
+    let doubled = check_exactly_once(&client, &b, &jobs).await;
+    println!(
+        "postgres: 50 jobs of {POSITIONS} positions succeeded after one of two processes was \
+         SIGKILLed; {} positions resumed from their records, {doubled} positions with two results",
+        resumed(&client, &b).await
+    );
 
-    // 200 more jobs shared by two live processes
+    // 100 more jobs shared by two live processes
     let mut ca = start(pa, dirs.0.path(), Some(&url));
     wait_healthy(&client, &a).await;
-    let ids = submit(&client, &b, 200).await;
+    let ids = submit(&client, &b, 100).await;
     let jobs = wait_all_done(&client, &a, &ids).await;
-    check_exactly_once(&jobs);
+    check_exactly_once(&client, &a, &jobs).await;
     let mut split = std::collections::BTreeMap::new();
     for j in &jobs {
         let w = j["worker"].as_str().unwrap_or("?");
@@ -239,7 +320,7 @@ async fn postgres_two_processes_one_killed_then_200_jobs_shared() {
         *split.entry(pid).or_insert(0) += 1;
         assert_eq!(j["attempts"], 1, "no job ran twice: {j}");
     }
-    println!("postgres: 200 jobs split between processes (by pid): {split:?}");
+    println!("postgres: 100 jobs split between processes (by pid): {split:?}");
     assert_eq!(split.len(), 2, "both processes took work: {split:?}");
     for c in [&mut ca, &mut cb] {
         c.kill().unwrap();
