@@ -33,10 +33,48 @@ pub(crate) fn to_i64(what: &str, v: u64) -> super::Result<i64> {
 }
 
 macro_rules! storage_body {
-    ($T:ty) => {
+    ($T:ty, $Row:ty) => {
         impl $T {
             fn now_us(&self) -> i64 {
                 to_us(self.clock.now())
+            }
+
+            fn capture_row(row: &$Row) -> Result<CaptureRow, sqlx::Error> {
+                use $crate::storage::sql::decode_row;
+                Ok(decode_row!(row, CaptureRow: id created_at_us layers samples sha256 size_bytes))
+            }
+
+            fn job_row(row: &$Row) -> Result<JobRow, sqlx::Error> {
+                use $crate::storage::sql::decode_row;
+                Ok(decode_row!(row, JobRow: id status attempts max_attempts rescues created_at_us
+                    started_at_us finished_at_us run_at_us lease_owner lease_token lease_expires_at_us
+                    request result last_error cancel_requested idempotency_key callback_url
+                    callback_status callback_attempts callback_last_error callback_next_at_us))
+            }
+
+            fn key_row(row: &$Row) -> Result<KeyRow, sqlx::Error> {
+                use $crate::storage::sql::decode_row;
+                Ok(decode_row!(row, KeyRow: request_sha256 state job_id updated_at_us))
+            }
+
+            fn result_row(row: &$Row) -> Result<ResultRow, sqlx::Error> {
+                use $crate::storage::sql::decode_row;
+                Ok(decode_row!(row, ResultRow: id created_at_us source job_id position_label
+                    capture_id outcome confidence engine_us total_us position_index))
+            }
+
+            /// A row of `GET_POSITION` or `RECORDED_POSITIONS`.
+            fn position_row(row: &$Row) -> Result<RecordedPosition> {
+                let meta = Self::result_row(row)?.into_meta()?;
+                let response: String = row.try_get("response")?;
+                let index = meta.position_index.ok_or_else(|| {
+                    StorageError::Corrupt(format!("result {}: no position index", meta.id))
+                })?;
+                Ok(RecordedPosition {
+                    index,
+                    response: parse_json("result response", &response)?,
+                    meta,
+                })
             }
 
             /// Reserves an idempotency key in its own transaction (or finds
@@ -71,7 +109,7 @@ macro_rules! storage_body {
                         }
                         continue;
                     };
-                    let key = sql::key_row(&found)?;
+                    let key = Self::key_row(&found)?;
                     let job = match (&key.job_id, key.state.as_str()) {
                         (Some(job_id), "done") => {
                             sqlx::query(sql::GET_JOB)
@@ -87,7 +125,7 @@ macro_rules! storage_body {
                             let row = job.ok_or_else(|| {
                                 StorageError::Corrupt("a replayed key lost its job".into())
                             })?;
-                            let job = sql::job_row(&row)?;
+                            let job = Self::job_row(&row)?;
                             Ok(Reservation::Replay(Box::new(job.into_record()?)))
                         }
                         KeyDecision::Mismatch => Err(StorageError::IdempotencyMismatch),
@@ -163,7 +201,7 @@ macro_rules! storage_body {
                         return Err(StorageError::IdempotencyInFlight);
                     }
                 }
-                let record = sql::job_row(&row)?.into_record()?;
+                let record = Self::job_row(&row)?.into_record()?;
                 tx.commit().await?;
                 Ok(record)
             }
@@ -179,7 +217,7 @@ macro_rules! storage_body {
                     .bind(index)
                     .fetch_optional(self.writer())
                     .await?;
-                row.map(|r| sql::recorded_position(&r)).transpose()
+                row.map(|r| Self::position_row(&r)).transpose()
             }
         }
 
@@ -262,7 +300,7 @@ macro_rules! storage_body {
                 else {
                     return Ok(None);
                 };
-                let meta = sql::capture_row(&row)?.into_meta()?;
+                let meta = Self::capture_row(&row)?.into_meta()?;
                 let body: Vec<u8> = row.try_get("body")?;
                 verified_capture(meta, body).map(Some)
             }
@@ -272,7 +310,7 @@ macro_rules! storage_body {
                     .bind(id)
                     .fetch_optional(self.reader())
                     .await?;
-                row.map(|r| sql::capture_row(&r)?.into_meta()).transpose()
+                row.map(|r| Self::capture_row(&r)?.into_meta()).transpose()
             }
 
             async fn list_captures(
@@ -290,7 +328,7 @@ macro_rules! storage_body {
                     .await?;
                 let items = rows
                     .iter()
-                    .map(|r| sql::capture_row(r)?.into_meta())
+                    .map(|r| Self::capture_row(r)?.into_meta())
                     .collect::<Result<Vec<_>>>()?;
                 Ok(paginate(items, limit, |m| (to_us(m.created_at), m.id.as_str())))
             }
@@ -392,7 +430,7 @@ macro_rules! storage_body {
                     .bind(job_id)
                     .fetch_all(self.reader())
                     .await?;
-                rows.iter().map(sql::recorded_position).collect()
+                rows.iter().map(Self::position_row).collect()
             }
 
             async fn get_result(&self, id: &str) -> Result<Option<StoredResult>> {
@@ -406,7 +444,7 @@ macro_rules! storage_body {
                 let request: String = row.try_get("request")?;
                 let scan: Option<Vec<u8>> = row.try_get("scan")?;
                 let response: String = row.try_get("response")?;
-                stored_result(sql::result_row(&row)?, &request, scan, &response).map(Some)
+                stored_result(Self::result_row(&row)?, &request, scan, &response).map(Some)
             }
 
             async fn list_results(
@@ -426,7 +464,7 @@ macro_rules! storage_body {
                     .await?;
                 let items = rows
                     .iter()
-                    .map(|r| sql::result_row(r)?.into_meta())
+                    .map(|r| Self::result_row(r)?.into_meta())
                     .collect::<Result<Vec<_>>>()?;
                 Ok(paginate(items, limit, |m| (to_us(m.created_at), m.id.as_str())))
             }
@@ -473,7 +511,7 @@ macro_rules! storage_body {
                     .bind(id)
                     .fetch_optional(self.reader())
                     .await?;
-                row.map(|r| sql::job_row(&r)?.into_record()).transpose()
+                row.map(|r| Self::job_row(&r)?.into_record()).transpose()
             }
 
             async fn list_jobs(
@@ -493,7 +531,7 @@ macro_rules! storage_body {
                     .await?;
                 let items = rows
                     .iter()
-                    .map(|r| sql::job_row(r)?.into_record())
+                    .map(|r| Self::job_row(r)?.into_record())
                     .collect::<Result<Vec<_>>>()?;
                 Ok(paginate(items, limit, |j| (to_us(j.created_at), j.id.as_str())))
             }
@@ -591,7 +629,7 @@ macro_rules! storage_body {
                     .bind(self.now_us())
                     .fetch_optional(self.writer())
                     .await?;
-                row.map(|r| sql::job_row(&r)?.into_record()).transpose()
+                row.map(|r| Self::job_row(&r)?.into_record()).transpose()
             }
 
             async fn claim_callbacks(&self, limit: u32, lease: Duration) -> Result<Vec<JobRecord>> {

@@ -8,7 +8,7 @@
 //! one at a time across replicas.
 
 use super::body::storage_body;
-use super::sql::{self, claim_set, claimable, job_columns, job_row};
+use super::sql::{self, claim_set, claimable, job_columns};
 use super::*;
 use sqlx::postgres::{PgArguments, PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::{Postgres, Row, Transaction};
@@ -157,7 +157,7 @@ impl PgStorage {
         let prev_attempts: i64 = row.try_get("prev_attempts")?;
         let prev_max: i64 = row.try_get("prev_max")?;
         Ok(Some(Claimed {
-            job: job_row(&row)?.into_record()?,
+            job: Self::job_row(&row)?.into_record()?,
             lease_token: token.to_string(),
             rescued: prev_status == "running",
             exhausted: prev_attempts >= prev_max,
@@ -171,8 +171,10 @@ impl PgStorage {
             .bind(until)
             .fetch_all(&self.pool)
             .await?;
-        rows.iter().map(|r| job_row(r)?.into_record()).collect()
+        rows.iter()
+            .map(|r| Self::job_row(r)?.into_record())
+            .collect()
     }
 }
 
-storage_body!(PgStorage);
+storage_body!(PgStorage, sqlx::postgres::PgRow);

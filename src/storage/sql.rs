@@ -5,9 +5,6 @@
 //! `UPDATE`, every `SET` expression sees the row as it was before the update
 //! on both databases; several statements below rely on that.
 
-use super::{CaptureRow, JobRow, KeyRow, RecordedPosition, ResultRow};
-use sqlx::{ColumnIndex, Decode, Row, Type};
-
 macro_rules! job_columns {
     () => {
         "id, status, attempts, max_attempts, rescues, created_at_us, started_at_us, finished_at_us, run_at_us, \
@@ -263,123 +260,13 @@ pub(crate) const PRUNE_KEYS: &str = "DELETE FROM idempotency_keys WHERE created_
 pub(crate) const PRUNE_RESULTS: &str = "DELETE FROM results WHERE created_at_us < $1";
 
 // ---------------------------------------------------------------------------
-// Row decoding, generic over the backend's row type.
+// Row decoding.
 
-fn get<'r, R, T>(row: &'r R, col: &str) -> Result<T, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    T: Decode<'r, R::Database> + Type<R::Database>,
-{
-    row.try_get(col)
+/// A row struct from the columns of the same names:
+/// `decode_row!(row, CaptureRow: id created_at_us …)`.
+macro_rules! decode_row {
+    ($row:expr, $T:ident: $($f:ident)*) => {
+        $T { $($f: sqlx::Row::try_get($row, stringify!($f))?,)* }
+    };
 }
-
-pub(crate) fn capture_row<R>(row: &R) -> Result<CaptureRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(CaptureRow {
-        id: get(row, "id")?,
-        created_at_us: get(row, "created_at_us")?,
-        layers: get(row, "layers")?,
-        samples: get(row, "samples")?,
-        sha256: get(row, "sha256")?,
-        size_bytes: get(row, "size_bytes")?,
-    })
-}
-
-pub(crate) fn job_row<R>(row: &R) -> Result<JobRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    bool: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(JobRow {
-        id: get(row, "id")?,
-        status: get(row, "status")?,
-        attempts: get(row, "attempts")?,
-        max_attempts: get(row, "max_attempts")?,
-        rescues: get(row, "rescues")?,
-        created_at_us: get(row, "created_at_us")?,
-        started_at_us: get(row, "started_at_us")?,
-        finished_at_us: get(row, "finished_at_us")?,
-        run_at_us: get(row, "run_at_us")?,
-        lease_owner: get(row, "lease_owner")?,
-        lease_token: get(row, "lease_token")?,
-        lease_expires_at_us: get(row, "lease_expires_at_us")?,
-        request: get(row, "request")?,
-        result: get(row, "result")?,
-        last_error: get(row, "last_error")?,
-        cancel_requested: get(row, "cancel_requested")?,
-        idempotency_key: get(row, "idempotency_key")?,
-        callback_url: get(row, "callback_url")?,
-        callback_status: get(row, "callback_status")?,
-        callback_attempts: get(row, "callback_attempts")?,
-        callback_last_error: get(row, "callback_last_error")?,
-        callback_next_at_us: get(row, "callback_next_at_us")?,
-    })
-}
-
-pub(crate) fn key_row<R>(row: &R) -> Result<KeyRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(KeyRow {
-        request_sha256: get(row, "request_sha256")?,
-        state: get(row, "state")?,
-        job_id: get(row, "job_id")?,
-        updated_at_us: get(row, "updated_at_us")?,
-    })
-}
-
-pub(crate) fn result_row<R>(row: &R) -> Result<ResultRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    f64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(ResultRow {
-        id: get(row, "id")?,
-        created_at_us: get(row, "created_at_us")?,
-        source: get(row, "source")?,
-        job_id: get(row, "job_id")?,
-        position_label: get(row, "position_label")?,
-        capture_id: get(row, "capture_id")?,
-        outcome: get(row, "outcome")?,
-        confidence: get(row, "confidence")?,
-        engine_us: get(row, "engine_us")?,
-        total_us: get(row, "total_us")?,
-        position_index: get(row, "position_index")?,
-    })
-}
-
-/// A row of [`GET_POSITION`] or [`RECORDED_POSITIONS`].
-pub(crate) fn recorded_position<R>(row: &R) -> super::Result<RecordedPosition>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    f64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    let meta = result_row(row)?.into_meta()?;
-    let response: String = get(row, "response")?;
-    let index = meta.position_index.ok_or_else(|| {
-        super::StorageError::Corrupt(format!("result {}: no position index", meta.id))
-    })?;
-    Ok(RecordedPosition {
-        index,
-        response: super::parse_json("result response", &response)?,
-        meta,
-    })
-}
+pub(crate) use decode_row;

@@ -9,7 +9,7 @@
 //! which WAL lets run beside the writer.
 
 use super::body::storage_body;
-use super::sql::{self, job_row};
+use super::sql;
 use super::*;
 use sqlx::sqlite::{
     SqliteArguments, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
@@ -185,7 +185,7 @@ impl SqliteStorage {
             .bind(expires)
             .fetch_one(&mut *tx)
             .await?;
-        let job = job_row(&row)?.into_record()?;
+        let job = Self::job_row(&row)?.into_record()?;
         tx.commit().await?;
         Ok(Some(Claimed {
             job,
@@ -212,7 +212,7 @@ impl SqliteStorage {
                 .fetch_optional(&mut *tx)
                 .await?;
             if let Some(row) = held {
-                jobs.push(job_row(&row)?.into_record()?);
+                jobs.push(Self::job_row(&row)?.into_record()?);
             }
         }
         tx.commit().await?;
@@ -220,4 +220,4 @@ impl SqliteStorage {
     }
 }
 
-storage_body!(SqliteStorage);
+storage_body!(SqliteStorage, sqlx::sqlite::SqliteRow);
