@@ -208,10 +208,8 @@ async fn disk_full_then_back() {
     down_then_back(Fault::DiskFull).await;
 }
 
-/// A running job whose storage goes away: it is neither lost nor recorded
-/// twice; it finishes once storage is back.
-#[tokio::test]
-async fn a_job_survives_storage_going_away_under_it() {
+/// A faulty app whose job leases run out 1.5 s after the last heartbeat.
+async fn short_lease_app() -> (TestApp, Arc<FaultyStorage>) {
     let dir = tempfile::tempdir().unwrap();
     let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
     let storage = FaultyStorage::new(real);
@@ -221,6 +219,14 @@ async fn a_job_survives_storage_going_away_under_it() {
         c.jobs.heartbeat = Duration::from_millis(500);
     })
     .await;
+    (app, storage)
+}
+
+/// A running job whose storage goes away: it is neither lost nor recorded
+/// twice; it finishes once storage is back.
+#[tokio::test]
+async fn a_job_survives_storage_going_away_under_it() {
+    let (app, storage) = short_lease_app().await;
     let (_, scan) = request_parts("paper-front-s0");
     // the result writes fail: complete never gets through while down
     storage.set_only(Fault::Unreachable, &["complete", "record_position"]);
@@ -289,15 +295,7 @@ async fn job_results(app: &TestApp, job_id: &str) -> Vec<(String, String)> {
 /// runs none again, and the job's figures are those of the records.
 #[tokio::test]
 async fn a_job_cut_off_between_its_records_and_its_completion_resumes_from_them() {
-    let dir = tempfile::tempdir().unwrap();
-    let real: Arc<dyn Storage> = Arc::new(SqliteStorage::open(dir.path()).await.unwrap());
-    let storage = FaultyStorage::new(real);
-    let app = spawn_app_on(storage.clone(), dir, |c| {
-        c.jobs.poll = Duration::from_millis(50);
-        c.jobs.lease = Duration::from_millis(1500);
-        c.jobs.heartbeat = Duration::from_millis(500);
-    })
-    .await;
+    let (app, storage) = short_lease_app().await;
     let (_, scan) = request_parts("paper-front-s0");
     let resumed_before = counter(&app, "portloc_jobs_positions_resumed_total").await;
     storage.set_only(Fault::Unreachable, &["complete"]);

@@ -46,7 +46,10 @@ async fn three_positions_as_one_job_with_the_papers_figures() {
     assert_eq!(got["scan"]["layers"].as_array().unwrap().len(), 145);
     // the JSON the client sent, regenerated from the compact stored form
     assert_eq!(got["scan"], scan_of("paper-front-s1"));
-    assert!(created["size_bytes"].as_u64().unwrap() < 200_000, "{created}");
+    assert!(
+        created["size_bytes"].as_u64().unwrap() < 200_000,
+        "{created}"
+    );
     // locate the capture by id
     let r = app
         .client
