@@ -5,9 +5,6 @@
 //! `UPDATE`, every `SET` expression sees the row as it was before the update
 //! on both databases; several statements below rely on that.
 
-use super::{CaptureRow, JobRow, KeyRow, ResultRow};
-use sqlx::{ColumnIndex, Decode, Row, Type};
-
 macro_rules! job_columns {
     () => {
         "id, status, attempts, max_attempts, rescues, created_at_us, started_at_us, finished_at_us, run_at_us, \
@@ -25,7 +22,8 @@ macro_rules! capture_columns {
 
 macro_rules! result_columns {
     () => {
-        "id, created_at_us, source, job_id, position_label, capture_id, outcome, confidence, engine_us, total_us"
+        "id, created_at_us, source, job_id, position_label, capture_id, outcome, confidence, engine_us, total_us, \
+         position_index"
     };
 }
 
@@ -83,12 +81,36 @@ pub(crate) const DELETE_CAPTURE: &str = "DELETE FROM captures WHERE id = $1";
 
 /// `$1` id, `$2` created, `$3` source, `$4` job id, `$5` position label, `$6` capture id,
 /// `$7` outcome, `$8` confidence, `$9` engine µs, `$10` total µs, `$11` request,
-/// `$12` scan, `$13` response.
+/// `$12` scan, `$13` response, `$14` position index.
 pub(crate) const INSERT_RESULT: &str = concat!(
     "INSERT INTO results (",
     result_columns!(),
     ", request, scan, response) \
-     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)"
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, $13)"
+);
+/// A job's position, as [`INSERT_RESULT`], only while the lease token `$15`
+/// holds the running job `$4`, and only if `($4, $14)` has no record yet
+/// (the unique index `results_job_position`).
+pub(crate) const RECORD_POSITION: &str = concat!(
+    "INSERT INTO results (",
+    result_columns!(),
+    ", request, scan, response) \
+     SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, $13 \
+     WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $4 AND lease_token = $15 AND status = 'running') \
+     ON CONFLICT (job_id, position_index) DO NOTHING"
+);
+/// `$1` job id, `$2` position index.
+pub(crate) const GET_POSITION: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    ", response FROM results WHERE job_id = $1 AND position_index = $2"
+);
+/// `$1` job id.
+pub(crate) const RECORDED_POSITIONS: &str = concat!(
+    "SELECT ",
+    result_columns!(),
+    ", response FROM results WHERE job_id = $1 AND position_index IS NOT NULL \
+     ORDER BY position_index"
 );
 pub(crate) const GET_RESULT: &str = concat!(
     "SELECT ",
@@ -238,101 +260,13 @@ pub(crate) const PRUNE_KEYS: &str = "DELETE FROM idempotency_keys WHERE created_
 pub(crate) const PRUNE_RESULTS: &str = "DELETE FROM results WHERE created_at_us < $1";
 
 // ---------------------------------------------------------------------------
-// Row decoding, generic over the backend's row type.
+// Row decoding.
 
-fn get<'r, R, T>(row: &'r R, col: &str) -> Result<T, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    T: Decode<'r, R::Database> + Type<R::Database>,
-{
-    row.try_get(col)
+/// A row struct from the columns of the same names:
+/// `decode_row!(row, CaptureRow: id created_at_us …)`.
+macro_rules! decode_row {
+    ($row:expr, $T:ident: $($f:ident)*) => {
+        $T { $($f: sqlx::Row::try_get($row, stringify!($f))?,)* }
+    };
 }
-
-pub(crate) fn capture_row<R>(row: &R) -> Result<CaptureRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(CaptureRow {
-        id: get(row, "id")?,
-        created_at_us: get(row, "created_at_us")?,
-        layers: get(row, "layers")?,
-        samples: get(row, "samples")?,
-        sha256: get(row, "sha256")?,
-        size_bytes: get(row, "size_bytes")?,
-    })
-}
-
-pub(crate) fn job_row<R>(row: &R) -> Result<JobRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    bool: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(JobRow {
-        id: get(row, "id")?,
-        status: get(row, "status")?,
-        attempts: get(row, "attempts")?,
-        max_attempts: get(row, "max_attempts")?,
-        rescues: get(row, "rescues")?,
-        created_at_us: get(row, "created_at_us")?,
-        started_at_us: get(row, "started_at_us")?,
-        finished_at_us: get(row, "finished_at_us")?,
-        run_at_us: get(row, "run_at_us")?,
-        lease_owner: get(row, "lease_owner")?,
-        lease_token: get(row, "lease_token")?,
-        lease_expires_at_us: get(row, "lease_expires_at_us")?,
-        request: get(row, "request")?,
-        result: get(row, "result")?,
-        last_error: get(row, "last_error")?,
-        cancel_requested: get(row, "cancel_requested")?,
-        idempotency_key: get(row, "idempotency_key")?,
-        callback_url: get(row, "callback_url")?,
-        callback_status: get(row, "callback_status")?,
-        callback_attempts: get(row, "callback_attempts")?,
-        callback_last_error: get(row, "callback_last_error")?,
-        callback_next_at_us: get(row, "callback_next_at_us")?,
-    })
-}
-
-pub(crate) fn key_row<R>(row: &R) -> Result<KeyRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(KeyRow {
-        request_sha256: get(row, "request_sha256")?,
-        state: get(row, "state")?,
-        job_id: get(row, "job_id")?,
-        updated_at_us: get(row, "updated_at_us")?,
-    })
-}
-
-pub(crate) fn result_row<R>(row: &R) -> Result<ResultRow, sqlx::Error>
-where
-    R: Row,
-    for<'a> &'a str: ColumnIndex<R>,
-    i64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    f64: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-    String: for<'r> Decode<'r, R::Database> + Type<R::Database>,
-{
-    Ok(ResultRow {
-        id: get(row, "id")?,
-        created_at_us: get(row, "created_at_us")?,
-        source: get(row, "source")?,
-        job_id: get(row, "job_id")?,
-        position_label: get(row, "position_label")?,
-        capture_id: get(row, "capture_id")?,
-        outcome: get(row, "outcome")?,
-        confidence: get(row, "confidence")?,
-        engine_us: get(row, "engine_us")?,
-        total_us: get(row, "total_us")?,
-    })
-}
+pub(crate) use decode_row;
