@@ -14,7 +14,7 @@
 //!
 //! The payload (all little-endian):
 //! - the sensor: `x_mm`, `y_mm`, `yaw_deg` (f64), direction (u8: 0 cw, 1 ccw),
-//!   `tilt_sigma_deg`, `position_sigma_mm` (f64);
+//!   `tilt_sigma_deg`, `position_sigma_mm`, `yaw_sigma_deg` (f64);
 //! - the rotation count (u32), then per rotation its `z_mm` (f64), the
 //!   lengths of its angles, distances and qualities (u32 each; `u32::MAX`
 //!   for no qualities) and the grid of its angles and of its distances (u8
@@ -175,7 +175,7 @@ fn payload(scan: &Scan) -> Vec<u8> {
         AngleDirection::Cw => 0,
         AngleDirection::Ccw => 1,
     });
-    for v in [s.tilt_sigma_deg, s.position_sigma_mm] {
+    for v in [s.tilt_sigma_deg, s.position_sigma_mm, s.yaw_sigma_deg] {
         out.extend_from_slice(&v.to_bits().to_le_bytes());
     }
     out.extend_from_slice(&(scan.rotations.len() as u32).to_le_bytes());
@@ -372,6 +372,7 @@ fn decode_v1(bytes: &[u8]) -> Result<Scan, StorageError> {
         direction,
         tilt_sigma_deg: r.f64()?,
         position_sigma_mm: r.f64()?,
+        yaw_sigma_deg: r.f64()?,
     };
     let count = r.u32()? as usize;
     // each rotation's header is 22 bytes: a count past the payload is corrupt
@@ -538,6 +539,9 @@ mod legacy {
         if let Some(p) = s.get("position_sigma_mm").filter(|p| !p.is_null()) {
             sensor.position_sigma_mm = num(p)?;
         }
+        if let Some(y) = s.get("yaw_sigma_deg").filter(|y| !y.is_null()) {
+            sensor.yaw_sigma_deg = num(y)?;
+        }
         let rotations = v
             .get("layers")?
             .as_array()?
@@ -576,6 +580,7 @@ mod tests {
             p.yaw_deg.to_bits(),
             p.tilt_sigma_deg.to_bits(),
             p.position_sigma_mm.to_bits(),
+            p.yaw_sigma_deg.to_bits(),
             p.direction as u64,
         ];
         for r in &s.rotations {
@@ -648,11 +653,10 @@ mod tests {
             value(),
             value(),
             any::<bool>(),
-            value(),
-            value(),
+            (value(), value(), value()),
             prop::collection::vec(rotation(), 0..6),
         )
-            .prop_map(|(x, y, yaw, ccw, tilt, pos, rotations)| Scan {
+            .prop_map(|(x, y, yaw, ccw, (tilt, pos, yaw_sigma), rotations)| Scan {
                 sensor: SensorPose {
                     x_mm: x,
                     y_mm: y,
@@ -664,6 +668,7 @@ mod tests {
                     },
                     tilt_sigma_deg: tilt,
                     position_sigma_mm: pos,
+                    yaw_sigma_deg: yaw_sigma,
                 },
                 rotations,
             })
