@@ -250,7 +250,9 @@ fn max_request_bytes() -> usize {
 /// its magic bytes, then JSON or CBOR (by the extension `.cbor` or by the
 /// first byte: a CBOR map, major type 5). `Err` carries the exit code and
 /// the message.
-fn read_request(path: &std::path::Path) -> Result<(portloc::api::BodyFormat, Vec<u8>), (u8, String)> {
+fn read_request(
+    path: &std::path::Path,
+) -> Result<(portloc::api::BodyFormat, Vec<u8>), (u8, String)> {
     use std::io::Read;
     let name = path.display();
     let mut raw = Vec::new();
@@ -344,8 +346,9 @@ fn simulate(
     let truth_path =
         truth.or_else(|| (out.as_os_str() != "-").then(|| out.with_extension("truth.json")));
     let res = write_out(out, &body).and_then(|whole| match &truth_path {
-        Some(p) => std::fs::write(p, serde_json::to_vec_pretty(&t).unwrap_or_default())
-            .map(|()| whole),
+        Some(p) => {
+            std::fs::write(p, serde_json::to_vec_pretty(&t).unwrap_or_default()).map(|()| whole)
+        }
         None => Ok(whole),
     });
     match res {

@@ -116,7 +116,9 @@ impl Kind {
         match self {
             Kind::InvalidJson => "The body is not well-formed JSON",
             Kind::InvalidCbor => "The body is not well-formed CBOR",
-            Kind::InvalidBody => "The body is well-formed, but a field is wrong, missing or unknown",
+            Kind::InvalidBody => {
+                "The body is well-formed, but a field is wrong, missing or unknown"
+            }
             Kind::InvalidCapture => "The capture text could not be parsed",
             Kind::InvalidParameter => "A query or path parameter could not be decoded",
             Kind::UnsupportedMediaType => "Unsupported content type",

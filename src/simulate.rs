@@ -120,10 +120,15 @@ pub fn scene(o: &SceneOptions) -> Result<Scene, String> {
             [dx, dy, dz] if v.iter().all(|x| x.is_finite() && x.abs() <= 100.0) => {
                 s.mount.offset_mm = [dx, dy, dz];
             }
-            _ => return Err("--mount-offset-mm takes dx,dy,dz: three numbers within 100 mm".into()),
+            _ => {
+                return Err("--mount-offset-mm takes dx,dy,dz: three numbers within 100 mm".into())
+            }
         }
     }
-    for (name, v) in [("--tilt-deg", s.mount.tilt_deg), ("--tilt-dir-deg", s.mount.tilt_dir_deg)] {
+    for (name, v) in [
+        ("--tilt-deg", s.mount.tilt_deg),
+        ("--tilt-dir-deg", s.mount.tilt_dir_deg),
+    ] {
         if !(v.is_finite() && v.abs() <= 360.0) {
             return Err(format!("{name} must be a finite angle"));
         }

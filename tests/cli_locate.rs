@@ -80,7 +80,11 @@ fn locate_exits_as_every_fixtures_truth_says() {
         .iter()
         .filter(|(p, _)| p.extension().is_some_and(|e| e == "gz"))
         .count();
-    assert!(all.len() >= 30 && gz >= 29, "{} fixtures, {gz} gzip", all.len());
+    assert!(
+        all.len() >= 30 && gz >= 29,
+        "{} fixtures, {gz} gzip",
+        all.len()
+    );
     let expected = must_find();
     assert_eq!(expected.len(), all.len(), "every fixture is in index.json");
     for (path, truth) in &all {
@@ -120,10 +124,10 @@ fn locate_reads_gzip_and_cbor_from_files_and_stdin() {
         e.finish().unwrap()
     };
     let files = [
-        ("req.cbor", cbor.clone()),      // by extension
-        ("req.bin", cbor.clone()),       // by the first byte
-        ("req.cbor.gz", gzip(&cbor)),    // gzip by magic, then by extension
-        ("req.data", gzip(&json)),       // gzip by magic, no extension
+        ("req.cbor", cbor.clone()),   // by extension
+        ("req.bin", cbor.clone()),    // by the first byte
+        ("req.cbor.gz", gzip(&cbor)), // gzip by magic, then by extension
+        ("req.data", gzip(&json)),    // gzip by magic, no extension
     ];
     let (_, reference, _) = locate(&fixtures().join("paper-front-s0.json"));
     for (name, bytes) in files {
@@ -183,8 +187,8 @@ fn exit_code_lines(help: &str) -> Vec<String> {
 
 #[test]
 fn exit_codes_are_in_help_and_in_the_readme_alike() {
-    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
-        .unwrap();
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
     for args in [&["--help"][..], &["locate", "--help"][..]] {
         let out = run(args);
         assert!(out.status.success());
@@ -197,7 +201,10 @@ fn exit_codes_are_in_help_and_in_the_readme_alike() {
             );
         }
         for l in &lines {
-            assert!(readme.contains(l.as_str()), "README lacks the help line {l:?}");
+            assert!(
+                readme.contains(l.as_str()),
+                "README lacks the help line {l:?}"
+            );
         }
     }
 }
@@ -260,13 +267,18 @@ fn every_option_says_its_default() {
 fn simulate_says_in_one_line_what_it_wrote_and_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("req.json");
-    let out = run(&["simulate", "--seed", "3", "--out", out_path.to_str().unwrap()]);
+    let out = run(&[
+        "simulate",
+        "--seed",
+        "3",
+        "--out",
+        out_path.to_str().unwrap(),
+    ]);
     assert!(out.status.success());
     let stdout = String::from_utf8(out.stdout).unwrap();
     assert_eq!(stdout.lines().count(), 1, "{stdout}");
     let truth: Value =
-        serde_json::from_slice(&std::fs::read(dir.path().join("req.truth.json")).unwrap())
-            .unwrap();
+        serde_json::from_slice(&std::fs::read(dir.path().join("req.truth.json")).unwrap()).unwrap();
     let c = &truth["center_mm"];
     for want in [
         format!("wrote {}", out_path.display()),
@@ -288,7 +300,10 @@ fn simulate_says_in_one_line_what_it_wrote_and_the_truth() {
     assert!(out.status.success());
     let _: Value = serde_json::from_slice(&out.stdout).expect("stdout is the request alone");
     let stderr = String::from_utf8(out.stderr).unwrap();
-    assert!(stderr.contains("wrote stdout") && stderr.contains("no port"), "{stderr}");
+    assert!(
+        stderr.contains("wrote stdout") && stderr.contains("no port"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -299,5 +314,8 @@ fn keygen_names_the_scopes() {
     let out = run(&["keygen", "--scope", "admin", "--name", "x"]);
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8(out.stderr).unwrap();
-    assert!(stderr.contains("read") && stderr.contains("write"), "{stderr}");
+    assert!(
+        stderr.contains("read") && stderr.contains("write"),
+        "{stderr}"
+    );
 }

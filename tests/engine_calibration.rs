@@ -140,17 +140,30 @@ fn envelope_study() {
     // calibrated at every tolerance: ECE over 5 bins <= 0.05
     for t in [0, 1, 2] {
         let ece = s.reliability[t].1;
-        assert!(ece <= 0.05, "tolerance {} mm: ECE {ece:.3}", study::TOLERANCES_MM[t]);
+        assert!(
+            ece <= 0.05,
+            "tolerance {} mm: ECE {ece:.3}",
+            study::TOLERANCES_MM[t]
+        );
     }
     // no error above 5 mm with confidence >= 0.5 at 2 mm
     assert_eq!(s.confident_far_misses, 0);
     // far range: median 3D error <= 1 mm at >= 500 mm
     let far: Vec<&study::Record> = records.iter().filter(|r| r.range_mm >= 500.0).collect();
     let far_median = study::summary(&far).median_error_mm;
-    println!("median 3D error at ranges >= 500 mm: {far_median:.3} mm over {}", far.len());
+    println!(
+        "median 3D error at ranges >= 500 mm: {far_median:.3} mm over {}",
+        far.len()
+    );
     assert!(far_median <= 1.0, "{far_median}");
     // every band is represented
     for (lo, hi) in BANDS_MM {
-        assert!(records.iter().filter(|r| r.range_mm >= lo && r.range_mm < hi).count() >= 30);
+        assert!(
+            records
+                .iter()
+                .filter(|r| r.range_mm >= lo && r.range_mm < hi)
+                .count()
+                >= 30
+        );
     }
 }

@@ -203,6 +203,11 @@ fn the_true_correction_makes_the_rig_exact() {
     assert!((truth.pitch_deg + TILT_DEG * TILT_DIR_DEG.to_radians().cos()).abs() < 1e-3);
     assert!((truth.roll_deg - TILT_DEG * TILT_DIR_DEG.to_radians().sin()).abs() < 1e-3);
     assert_eq!(truth.yaw_deg, 1.5);
-    let MountCorrection { dx_mm, dy_mm, dz_mm, .. } = truth;
+    let MountCorrection {
+        dx_mm,
+        dy_mm,
+        dz_mm,
+        ..
+    } = truth;
     assert_eq!([dx_mm, dy_mm, dz_mm], OFFSET);
 }

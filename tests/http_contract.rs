@@ -53,7 +53,10 @@ fn resolve<'a>(spec: &'a Value, s: &'a Value) -> (Option<String>, &'a Value) {
     match s.get("$ref").and_then(Value::as_str) {
         Some(r) => {
             let name = r.rsplit('/').next().unwrap().to_string();
-            (Some(name.clone()), &spec["components"]["schemas"][name.as_str()])
+            (
+                Some(name.clone()),
+                &spec["components"]["schemas"][name.as_str()],
+            )
         }
         None => (None, s),
     }
@@ -98,10 +101,8 @@ fn reachable(spec: &Value, s: &Value, out: &mut BTreeSet<String>) {
 /// branch of a oneOf a document is).
 fn fits(s: &Value, doc: &Value) -> bool {
     let props = s.get("properties").and_then(Value::as_object);
-    doc.as_object().is_some_and(|o| {
-        o.keys()
-            .all(|k| props.is_some_and(|p| p.contains_key(k)))
-    })
+    doc.as_object()
+        .is_some_and(|o| o.keys().all(|k| props.is_some_and(|p| p.contains_key(k))))
 }
 
 /// The places in `doc` where schema `s` says object: (pointer, schema name).
@@ -220,7 +221,10 @@ async fn every_object_schema_refuses_an_array_in_its_place() {
         };
         let mut sites = BTreeMap::new();
         object_sites(&spec, schema, base, "", &mut sites);
-        assert!(sites.len() >= 2 || path.ends_with("layers"), "{path}: {sites:?}");
+        assert!(
+            sites.len() >= 2 || path.ends_with("layers"),
+            "{path}: {sites:?}"
+        );
         for (ptr, name) in &sites {
             covered.insert(name.clone());
             let bad = array_in_place(base, ptr);
@@ -254,7 +258,10 @@ async fn every_object_schema_refuses_an_array_in_its_place() {
     // schema reachable from a request body was put in an array's place
     for (path, item) in spec["paths"].as_object().unwrap() {
         if item["post"]["requestBody"]["content"]["application/json"].is_object() {
-            assert!(posted_paths.contains(path.as_str()), "POST {path} not walked");
+            assert!(
+                posted_paths.contains(path.as_str()),
+                "POST {path} not walked"
+            );
         }
     }
     let missed: Vec<_> = wanted.difference(&covered).collect();
@@ -309,104 +316,315 @@ fn mistakes() -> Vec<Case> {
         field_detail,
     };
     vec![
-        case("malformed: cut short", "/v1/locate", j, br#"{"scan": {"sensor": "#.to_vec(),
-            400, Kind::InvalidJson, None, "malformed JSON: EOF while parsing a value", None),
-        case("malformed: not JSON", "/v1/locate", j, b"hello".to_vec(),
-            400, Kind::InvalidJson, None, "malformed JSON: expected value at line 1 column 1", None),
-        case("malformed: NaN literal", "/v1/locate", j, br#"{"tolerance_mm": NaN}"#.to_vec(),
-            400, Kind::InvalidJson, None, "malformed JSON: expected value", None),
-        case("malformed: trailing characters", "/v1/locate", j, br#"{"capture_id": "c"} x"#.to_vec(),
-            400, Kind::InvalidJson, None, "malformed JSON: trailing characters", None),
-        case("wrong type: a string for a number", "/v1/locate", j,
+        case(
+            "malformed: cut short",
+            "/v1/locate",
+            j,
+            br#"{"scan": {"sensor": "#.to_vec(),
+            400,
+            Kind::InvalidJson,
+            None,
+            "malformed JSON: EOF while parsing a value",
+            None,
+        ),
+        case(
+            "malformed: not JSON",
+            "/v1/locate",
+            j,
+            b"hello".to_vec(),
+            400,
+            Kind::InvalidJson,
+            None,
+            "malformed JSON: expected value at line 1 column 1",
+            None,
+        ),
+        case(
+            "malformed: NaN literal",
+            "/v1/locate",
+            j,
+            br#"{"tolerance_mm": NaN}"#.to_vec(),
+            400,
+            Kind::InvalidJson,
+            None,
+            "malformed JSON: expected value",
+            None,
+        ),
+        case(
+            "malformed: trailing characters",
+            "/v1/locate",
+            j,
+            br#"{"capture_id": "c"} x"#.to_vec(),
+            400,
+            Kind::InvalidJson,
+            None,
+            "malformed JSON: trailing characters",
+            None,
+        ),
+        case(
+            "wrong type: a string for a number",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["layers"][0]["z_mm"] = json!("high")),
-            400, Kind::InvalidBody, Some("/scan/layers/0/z_mm"),
-            "expected a number (mm), found the string \"high\"", None),
-        case("wrong type: null for a number", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/layers/0/z_mm"),
+            "expected a number (mm), found the string \"high\"",
+            None,
+        ),
+        case(
+            "wrong type: null for a number",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["sensor"]["yaw_deg"] = Value::Null),
-            400, Kind::InvalidBody, Some("/scan/sensor/yaw_deg"),
-            "expected a number (degrees), found null", None),
-        case("wrong type: an array for an object", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor/yaw_deg"),
+            "expected a number (degrees), found null",
+            None,
+        ),
+        case(
+            "wrong type: an array for an object",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["sensor"] = json!([302, 355, 90])),
-            400, Kind::InvalidBody, Some("/scan/sensor"),
-            "expected an object with x_mm, y_mm, yaw_deg", None),
-        case("wrong type: an array for x, y, z", "/v1/jobs", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor"),
+            "expected an object with x_mm, y_mm, yaw_deg",
+            None,
+        ),
+        case(
+            "wrong type: an array for x, y, z",
+            "/v1/jobs",
+            j,
             edit(full_job(), |v| v["truth_mm"] = json!([305, 0, 170])),
-            400, Kind::InvalidBody, Some("/truth_mm"),
-            "expected an object with x, y, z, found an array", None),
-        case("wrong type: an object for an array", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/truth_mm"),
+            "expected an object with x, y, z, found an array",
+            None,
+        ),
+        case(
+            "wrong type: an object for an array",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["layers"] = json!({})),
-            400, Kind::InvalidBody, Some("/scan/layers"),
-            "expected an array, found an object", None),
-        case("wrong type: a boolean for a string", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/layers"),
+            "expected an array, found an object",
+            None,
+        ),
+        case(
+            "wrong type: a boolean for a string",
+            "/v1/locate",
+            j,
             br#"{"capture_id": true}"#.to_vec(),
-            400, Kind::InvalidBody, Some("/capture_id"),
-            "expected a string, found true", None),
-        case("missing field", "/v1/locate", j,
-            locate_with(|v| { v["scan"]["sensor"].as_object_mut().unwrap().remove("yaw_deg"); }),
-            400, Kind::InvalidBody, Some("/scan/sensor/yaw_deg"),
-            "`yaw_deg` is required", Some("required field missing")),
-        case("missing field in an array element", "/v1/jobs", j,
-            edit(full_job(), |v| { v["positions"][0].as_object_mut().unwrap().remove("label"); }),
-            400, Kind::InvalidBody, Some("/positions/0/label"),
-            "`label` is required", Some("required field missing")),
-        case("unknown field", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/capture_id"),
+            "expected a string, found true",
+            None,
+        ),
+        case(
+            "missing field",
+            "/v1/locate",
+            j,
+            locate_with(|v| {
+                v["scan"]["sensor"]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("yaw_deg");
+            }),
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor/yaw_deg"),
+            "`yaw_deg` is required",
+            Some("required field missing"),
+        ),
+        case(
+            "missing field in an array element",
+            "/v1/jobs",
+            j,
+            edit(full_job(), |v| {
+                v["positions"][0].as_object_mut().unwrap().remove("label");
+            }),
+            400,
+            Kind::InvalidBody,
+            Some("/positions/0/label"),
+            "`label` is required",
+            Some("required field missing"),
+        ),
+        case(
+            "unknown field",
+            "/v1/locate",
+            j,
             locate_with(|v| v["tolerence_mm"] = json!(5.0)),
-            400, Kind::InvalidBody, Some("/tolerence_mm"),
-            "`tolerence_mm` is not a field here; the fields are scan, capture_id, method", Some("unknown field")),
-        case("unknown field, nested", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/tolerence_mm"),
+            "`tolerence_mm` is not a field here; the fields are scan, capture_id, method",
+            Some("unknown field"),
+        ),
+        case(
+            "unknown field, nested",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["sensor"]["yaw"] = json!(1)),
-            400, Kind::InvalidBody, Some("/scan/sensor/yaw"),
-            "`yaw` is not a field here", Some("unknown field")),
-        case("duplicate field", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor/yaw"),
+            "`yaw` is not a field here",
+            Some("unknown field"),
+        ),
+        case(
+            "duplicate field",
+            "/v1/locate",
+            j,
             br#"{"capture_id": "a", "capture_id": "b"}"#.to_vec(),
-            400, Kind::InvalidBody, Some("/capture_id"),
-            "`capture_id` is given more than once", None),
-        case("unknown enum value", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/capture_id"),
+            "`capture_id` is given more than once",
+            None,
+        ),
+        case(
+            "unknown enum value",
+            "/v1/locate",
+            j,
             locate_with(|v| v["method"] = json!("magic")),
-            400, Kind::InvalidBody, Some("/method"),
-            "expected one of \"fit\", \"paper\", found \"magic\"", None),
-        case("out of range: an integer too large", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/method"),
+            "expected one of \"fit\", \"paper\", found \"magic\"",
+            None,
+        ),
+        case(
+            "out of range: an integer too large",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["layers"][0]["quality"][1] = json!(70000)),
-            400, Kind::InvalidBody, Some("/scan/layers/0/quality/1"),
-            "out of range: expected an integer from 0 to 65535, found the number 70000", None),
-        case("out of range: a negative count", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/layers/0/quality/1"),
+            "out of range: expected an integer from 0 to 65535, found the number 70000",
+            None,
+        ),
+        case(
+            "out of range: a negative count",
+            "/v1/locate",
+            j,
             locate_with(|v| v["paper"] = json!({"rotation": -1})),
-            400, Kind::InvalidBody, Some("/paper/rotation"),
-            "found the number -1", None),
-        case("out of range: a number too large to represent", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/paper/rotation"),
+            "found the number -1",
+            None,
+        ),
+        case(
+            "out of range: a number too large to represent",
+            "/v1/locate",
+            j,
             br#"{"tolerance_mm": 1e999}"#.to_vec(),
-            400, Kind::InvalidBody, Some("/tolerance_mm"),
-            "out of range: the number is too large to be represented", None),
-        case("wrong length", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/tolerance_mm"),
+            "out of range: the number is too large to be represented",
+            None,
+        ),
+        case(
+            "wrong length",
+            "/v1/locate",
+            j,
             locate_with(|v| v["port"] = json!({"window_deg": [1.0, 2.0, 3.0]})),
-            400, Kind::InvalidBody, Some("/port/window_deg"),
-            "expected an array of 2 values, found 3 values", None),
-        case("out of range value (validation)", "/v1/locate", j,
+            400,
+            Kind::InvalidBody,
+            Some("/port/window_deg"),
+            "expected an array of 2 values, found 3 values",
+            None,
+        ),
+        case(
+            "out of range value (validation)",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["layers"][0]["angle_deg"][2] = json!(361.0)),
-            422, Kind::ValidationFailed, Some("/scan/layers/0/angle_deg/2"),
-            "must be a finite angle in [0, 360] degrees", None),
-        case("inconsistent values (validation)", "/v1/locate", j,
+            422,
+            Kind::ValidationFailed,
+            Some("/scan/layers/0/angle_deg/2"),
+            "must be a finite angle in [0, 360] degrees",
+            None,
+        ),
+        case(
+            "inconsistent values (validation)",
+            "/v1/locate",
+            j,
             locate_with(|v| v["scan"]["layers"][0]["distance_mm"] = json!([1.0])),
-            422, Kind::ValidationFailed, Some("/scan/layers/0/distance_mm"),
-            "holds 1 values but angle_deg holds 3", None),
-        case("CBOR: malformed", "/v1/locate", c, vec![0xa1, 0x64, b's'],
-            400, Kind::InvalidCbor, None, "malformed CBOR: end of input", None),
-        case("CBOR: an array for an object", "/v1/locate", c,
+            422,
+            Kind::ValidationFailed,
+            Some("/scan/layers/0/distance_mm"),
+            "holds 1 values but angle_deg holds 3",
+            None,
+        ),
+        case(
+            "CBOR: malformed",
+            "/v1/locate",
+            c,
+            vec![0xa1, 0x64, b's'],
+            400,
+            Kind::InvalidCbor,
+            None,
+            "malformed CBOR: end of input",
+            None,
+        ),
+        case(
+            "CBOR: an array for an object",
+            "/v1/locate",
+            c,
             cbor_with(|v| v["scan"]["sensor"] = json!([302, 355, 90])),
-            400, Kind::InvalidBody, Some("/scan/sensor"),
-            "expected an object with x_mm, y_mm, yaw_deg", None),
-        case("CBOR: missing field", "/v1/locate", c,
-            cbor_with(|v| { v["scan"]["sensor"].as_object_mut().unwrap().remove("yaw_deg"); }),
-            400, Kind::InvalidBody, Some("/scan/sensor/yaw_deg"),
-            "`yaw_deg` is required", Some("required field missing")),
-        case("CBOR: a string for a number", "/v1/locate", c,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor"),
+            "expected an object with x_mm, y_mm, yaw_deg",
+            None,
+        ),
+        case(
+            "CBOR: missing field",
+            "/v1/locate",
+            c,
+            cbor_with(|v| {
+                v["scan"]["sensor"]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("yaw_deg");
+            }),
+            400,
+            Kind::InvalidBody,
+            Some("/scan/sensor/yaw_deg"),
+            "`yaw_deg` is required",
+            Some("required field missing"),
+        ),
+        case(
+            "CBOR: a string for a number",
+            "/v1/locate",
+            c,
             cbor_with(|v| v["scan"]["layers"][0]["angle_deg"][1] = json!("north")),
-            400, Kind::InvalidBody, Some("/scan/layers/0/angle_deg/1"),
-            "expected a number (degrees), found the string \"north\"", None),
-        case("CBOR: a string for an integer", "/v1/locate", c,
+            400,
+            Kind::InvalidBody,
+            Some("/scan/layers/0/angle_deg/1"),
+            "expected a number (degrees), found the string \"north\"",
+            None,
+        ),
+        case(
+            "CBOR: a string for an integer",
+            "/v1/locate",
+            c,
             cbor_with(|v| v["scan"]["layers"][0]["quality"][0] = json!("high")),
-            400, Kind::InvalidBody, Some("/scan/layers/0/quality/0"),
-            "expected an integer from 0 to 65535, found a string", None),
+            400,
+            Kind::InvalidBody,
+            Some("/scan/layers/0/quality/0"),
+            "expected an integer from 0 to 65535, found a string",
+            None,
+        ),
     ]
 }
 
@@ -414,20 +632,31 @@ fn mistakes() -> Vec<Case> {
 async fn a_table_of_mistakes_gets_problems_in_the_clients_words() {
     let app = spawn_app().await;
     let table = mistakes();
-    let kinds: BTreeSet<&str> = table.iter().map(|c| c.what.split(':').next().unwrap()).collect();
+    let kinds: BTreeSet<&str> = table
+        .iter()
+        .map(|c| c.what.split(':').next().unwrap())
+        .collect();
     assert!(table.len() >= 12 && kinds.len() >= 8, "{kinds:?}");
     for c in table {
         let (s, v) = post(&app, c.path, c.ct, c.body).await;
         let what = c.what;
         assert_eq!(s, c.status, "{what}: {v}");
-        assert_eq!(v["type"], format!("/problems/{}", c.kind.slug()), "{what}: {v}");
+        assert_eq!(
+            v["type"],
+            format!("/problems/{}", c.kind.slug()),
+            "{what}: {v}"
+        );
         assert_eq!(v["title"], c.kind.title(), "{what}: {v}");
         if let Some(p) = c.pointer {
             assert_eq!(v["pointer"], p, "{what}: {v}");
             assert_eq!(v["errors"][0]["pointer"], p, "{what}: {v}");
         }
         let detail = v["detail"].as_str().unwrap();
-        assert!(detail.contains(c.detail), "{what}: {detail:?} lacks {:?}", c.detail);
+        assert!(
+            detail.contains(c.detail),
+            "{what}: {detail:?} lacks {:?}",
+            c.detail
+        );
         if let Some(fd) = c.field_detail {
             assert_eq!(v["errors"][0]["detail"], fd, "{what}: {v}");
         }
@@ -492,7 +721,13 @@ async fn no_problem_detail_names_a_rust_type_across_the_fuzz_seeds() {
             // and every object of it as an array
             let mut sites = BTreeMap::new();
             let spec = spec();
-            object_sites(&spec, body_schema(&spec, "/v1/locate", "application/json"), &doc, "", &mut sites);
+            object_sites(
+                &spec,
+                body_schema(&spec, "/v1/locate", "application/json"),
+                &doc,
+                "",
+                &mut sites,
+            );
             for ptr in sites.keys() {
                 let bad = serde_json::to_vec(&array_in_place(&doc, ptr)).unwrap();
                 let (s, v) = post(&app, "/v1/locate", "application/json", bad).await;
@@ -503,9 +738,15 @@ async fn no_problem_detail_names_a_rust_type_across_the_fuzz_seeds() {
     }
     for (name, body) in corpus("parse_csv") {
         let (path, ct) = if name.ends_with(".csv") {
-            ("/v1/captures?x_mm=302&y_mm=305&yaw_deg=90".to_string(), "text/csv")
+            (
+                "/v1/captures?x_mm=302&y_mm=305&yaw_deg=90".to_string(),
+                "text/csv",
+            )
         } else if name.ends_with(".json") {
-            (format!("/v1/captures/{cap}/layers?z_mm=150"), "application/json")
+            (
+                format!("/v1/captures/{cap}/layers?z_mm=150"),
+                "application/json",
+            )
         } else {
             (format!("/v1/captures/{cap}/layers?z_mm=150"), "text/plain")
         };
@@ -523,9 +764,11 @@ async fn no_problem_detail_names_a_rust_type_across_the_fuzz_seeds() {
 async fn a_bare_laserscan_appends_like_its_rosbridge_message() {
     let app = spawn_app().await;
     let ids = [create_capture(&app).await, create_capture(&app).await];
-    let fixture = std::fs::read_to_string(fixtures_dir().join("formats/rosbridge_laserscan.json")).unwrap();
+    let fixture =
+        std::fs::read_to_string(fixtures_dir().join("formats/rosbridge_laserscan.json")).unwrap();
     // Python's bare non-finite tokens as the strings bridges also send
-    let quoted = portloc::formats::rosbridge::quote_bare_non_finite(fixture.as_bytes()).into_owned();
+    let quoted =
+        portloc::formats::rosbridge::quote_bare_non_finite(fixture.as_bytes()).into_owned();
     let bare: Vec<String> = serde_json::Deserializer::from_slice(&quoted)
         .into_iter::<Value>()
         .map(|m| m.unwrap()["msg"].to_string())
@@ -551,7 +794,10 @@ async fn a_bare_laserscan_appends_like_its_rosbridge_message() {
     assert_eq!(v1["samples"], v2["samples"]);
     // the stored scans are the same
     let get = |id: String| {
-        let c = app.client.get(app.url(&format!("/v1/captures/{id}"))).send();
+        let c = app
+            .client
+            .get(app.url(&format!("/v1/captures/{id}")))
+            .send();
         async move { c.await.unwrap().json::<Value>().await.unwrap() }
     };
     let (a, b) = (get(ids[0].clone()).await, get(ids[1].clone()).await);
@@ -579,6 +825,12 @@ async fn a_bare_laserscan_appends_like_its_rosbridge_message() {
         .iter()
         .filter_map(|b| b["$ref"].as_str())
         .collect();
-    assert!(refs.iter().any(|r| r.ends_with("/LaserScanDto")), "{schema}");
-    assert!(refs.iter().any(|r| r.ends_with("/RosbridgeMessageDto")), "{schema}");
+    assert!(
+        refs.iter().any(|r| r.ends_with("/LaserScanDto")),
+        "{schema}"
+    );
+    assert!(
+        refs.iter().any(|r| r.ends_with("/RosbridgeMessageDto")),
+        "{schema}"
+    );
 }

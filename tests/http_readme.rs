@@ -74,14 +74,20 @@ fn the_route_table_lists_every_operation_of_the_spec_and_no_other() {
         .map(|(m, p)| (m.to_string(), p.to_string()))
         .collect();
     let missing: Vec<_> = in_spec.difference(&listed).collect();
-    assert!(missing.is_empty(), "operations missing from the README: {missing:?}");
+    assert!(
+        missing.is_empty(),
+        "operations missing from the README: {missing:?}"
+    );
     let extra: Vec<_> = listed
         .difference(&in_spec)
         .filter(|r| !outside.contains(*r))
         .collect();
     assert!(extra.is_empty(), "README rows that are no route: {extra:?}");
     let unlisted: Vec<_> = outside.difference(&listed).collect();
-    assert!(unlisted.is_empty(), "routes outside the spec missing: {unlisted:?}");
+    assert!(
+        unlisted.is_empty(),
+        "routes outside the spec missing: {unlisted:?}"
+    );
 }
 
 /// A client that shows redirects instead of following them, as curl does.
@@ -123,5 +129,8 @@ async fn get_docs_redirects_with_a_body_that_names_the_new_location() {
     // and the UI is there
     let r = client.get(app.url("/docs/")).send().await.unwrap();
     assert_eq!(r.status(), 200);
-    assert!(r.text().await.unwrap().contains("swagger"), "the Swagger UI page");
+    assert!(
+        r.text().await.unwrap().contains("swagger"),
+        "the Swagger UI page"
+    );
 }

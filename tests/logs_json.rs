@@ -54,7 +54,12 @@ impl Served {
         let dir = tempfile::tempdir().unwrap();
         let port = free_port();
         let mut child = Command::new(env!("CARGO_BIN_EXE_portloc"))
-            .args(["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"])
+            .args([
+                "serve",
+                "--addr",
+                &format!("127.0.0.1:{port}"),
+                "--data-dir",
+            ])
             .arg(dir.path())
             .args(extra)
             .env("RUST_LOG", "info")
@@ -277,5 +282,8 @@ async fn text_logs_into_a_pipe_have_no_colour_codes() {
     let text = lines.join("\n");
     assert!(text.contains("portloc listening"), "{text}");
     assert!(text.contains("/v1/nothing-here"), "{text}");
-    assert!(!text.contains('\u{1b}'), "ANSI escape codes in a pipe: {text:?}");
+    assert!(
+        !text.contains('\u{1b}'),
+        "ANSI escape codes in a pipe: {text:?}"
+    );
 }

@@ -3,7 +3,9 @@
 //! service's own parsers, real rooms stacked as layers never yield a port,
 //! and the static part of the A1 recording checks the simulator's noise.
 
-use portloc::engine::{self, AngleDirection, LocateConfig, LocateError, Rotation, Scan, SensorPose};
+use portloc::engine::{
+    self, AngleDirection, LocateConfig, LocateError, Rotation, Scan, SensorPose,
+};
 use portloc::formats::{parse_rosbridge, parse_ultra_simple};
 use std::path::PathBuf;
 
@@ -89,11 +91,23 @@ fn a1_capstone_stacked_is_no_port() {
     let rots = parse_ultra_simple(&real(A1_CAPSTONE), 0.0).unwrap();
     let full = &rots[1..];
     // the static room: 16 turns as 16 layers, and as 8 layers of 2 turns
-    assert_no_port(&stacked(&full[..16], 1, 2.0, AngleDirection::Cw), "static, 16 layers");
-    assert_no_port(&stacked(&full[..16], 2, 3.0, AngleDirection::Cw), "static, 8 layers x 2");
+    assert_no_port(
+        &stacked(&full[..16], 1, 2.0, AngleDirection::Cw),
+        "static, 16 layers",
+    );
+    assert_no_port(
+        &stacked(&full[..16], 2, 3.0, AngleDirection::Cw),
+        "static, 8 layers x 2",
+    );
     // the robot moving: every turn a layer
-    assert_no_port(&stacked(full, 1, 2.0, AngleDirection::Cw), "moving, 165 layers");
-    assert_no_port(&stacked(&full[16..76], 3, 2.0, AngleDirection::Cw), "moving, 20 layers x 3");
+    assert_no_port(
+        &stacked(full, 1, 2.0, AngleDirection::Cw),
+        "moving, 165 layers",
+    );
+    assert_no_port(
+        &stacked(&full[16..76], 3, 2.0, AngleDirection::Cw),
+        "moving, 20 layers x 3",
+    );
 }
 
 /// The static part of the A1 recording against the simulator's noise
@@ -145,7 +159,10 @@ fn a1_static_noise_against_the_simulator() {
     );
     // the simulator is not optimistic: its noise is at least the real spread
     assert!(median_sd <= sim, "real {median_sd} vs simulated {sim}");
-    assert!(median_sd > 0.2, "{median_sd}: a static scene with no noise is not a capture");
+    assert!(
+        median_sd > 0.2,
+        "{median_sd}: a static scene with no noise is not a capture"
+    );
 }
 
 #[test]
@@ -166,7 +183,10 @@ fn a1_readme_excerpt_is_one_turn() {
     assert!(q.iter().all(|&q| q == 0 || (9..=45).contains(&q)));
     // stacked with itself it is a flat room, no port
     let layers: Vec<Rotation> = (0..12).map(|_| r.clone()).collect();
-    assert_no_port(&stacked(&layers, 1, 2.0, AngleDirection::Cw), "README turn x 12");
+    assert_no_port(
+        &stacked(&layers, 1, 2.0, AngleDirection::Cw),
+        "README turn x 12",
+    );
 }
 
 /// A rosbag LaserScan CSV row (SOURCES.md: the header is one column off,
@@ -177,7 +197,10 @@ fn row_to_rosbridge(row: &str) -> String {
     let num = |i: usize| -> f64 { f[i].parse().unwrap() };
     let (angle_min, angle_max, inc) = (num(6), num(7), num(8));
     let (range_min, range_max) = (num(11), num(12));
-    let rest: Vec<String> = f[13..].iter().map(|s| s.trim_matches(['[', ']']).to_string()).collect();
+    let rest: Vec<String> = f[13..]
+        .iter()
+        .map(|s| s.trim_matches(['[', ']']).to_string())
+        .collect();
     let (ranges, intensities): (Vec<String>, Vec<String>) = if rest.len() == 720 {
         (rest[..360].to_vec(), rest[360..].to_vec())
     } else {

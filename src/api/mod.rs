@@ -246,9 +246,11 @@ pub fn problem_of(e: &LocateError) -> Problem {
                 wording::scrub(&s.message),
             )
         }
-        LocateError::InvalidConfig { path, message } => {
-            Problem::at(Kind::ValidationFailed, path.clone(), wording::scrub(message))
-        }
+        LocateError::InvalidConfig { path, message } => Problem::at(
+            Kind::ValidationFailed,
+            path.clone(),
+            wording::scrub(message),
+        ),
         LocateError::PortNotFound(n) => {
             let mut p = Problem::new(Kind::PortNotFound, n.to_string());
             p.reason = Some(not_found_reason(n).to_string());
@@ -315,27 +317,30 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
             rotations: scan.rotations.len(),
             samples: scan.sample_count(),
             capture_id: None,
-            fit: l.fit.zip(l.uncertainty.as_ref()).map(|(f, u)| FitDiagnosticsDto {
-                layers: f.layers,
-                rotations: f.rotations,
-                samples: f.samples,
-                candidates: f.candidates,
-                wall_distance_mm: f.wall_distance_mm,
-                wall_sigma_mm: f.wall_sigma_mm,
-                wall_inliers: f.wall_inliers,
-                reference_beta_deg: f.reference_beta_deg,
-                reference_sigma_deg: f.reference_sigma_deg,
-                circle_rms_mm: f.circle_rms_mm,
-                chi2_per_dof: f.chi2_per_dof,
-                edge_points: f.edge_points,
-                outliers: f.outliers,
-                rows_with_edges: f.rows_with_edges,
-                iterations: f.iterations,
-                port_angle_deg: [f.port_angle_deg.0, f.port_angle_deg.1],
-                unconstrained_radius_mm: f.unconstrained_radius_mm,
-                dominant_uncertainty: u.dominant().into(),
-                uncertainty_sources_mm: u.into(),
-            }),
+            fit: l
+                .fit
+                .zip(l.uncertainty.as_ref())
+                .map(|(f, u)| FitDiagnosticsDto {
+                    layers: f.layers,
+                    rotations: f.rotations,
+                    samples: f.samples,
+                    candidates: f.candidates,
+                    wall_distance_mm: f.wall_distance_mm,
+                    wall_sigma_mm: f.wall_sigma_mm,
+                    wall_inliers: f.wall_inliers,
+                    reference_beta_deg: f.reference_beta_deg,
+                    reference_sigma_deg: f.reference_sigma_deg,
+                    circle_rms_mm: f.circle_rms_mm,
+                    chi2_per_dof: f.chi2_per_dof,
+                    edge_points: f.edge_points,
+                    outliers: f.outliers,
+                    rows_with_edges: f.rows_with_edges,
+                    iterations: f.iterations,
+                    port_angle_deg: [f.port_angle_deg.0, f.port_angle_deg.1],
+                    unconstrained_radius_mm: f.unconstrained_radius_mm,
+                    dominant_uncertainty: u.dominant().into(),
+                    uncertainty_sources_mm: u.into(),
+                }),
             paper: l.paper.map(|p| {
                 let sec = |s: engine::TargetSection| TargetSectionDto {
                     layer_index: s.layer_index,

@@ -324,7 +324,8 @@ impl<'de, A: VariantAccess<'de>> VariantAccess<'de> for StrictVariant<A> {
         fields: &'static [&'static str],
         v: V,
     ) -> Result<V::Value, A::Error> {
-        self.0.struct_variant(fields, Wrap::new(v, Expect::Object(fields)))
+        self.0
+            .struct_variant(fields, Wrap::new(v, Expect::Object(fields)))
     }
 }
 
@@ -395,7 +396,8 @@ impl<'de, D: Deserializer<'de>> Deserializer<'de> for Strict<D> {
 
     #[inline]
     fn deserialize_tuple<V: Visitor<'de>>(self, len: usize, v: V) -> Result<V::Value, D::Error> {
-        self.0.deserialize_tuple(len, Wrap::new(v, Expect::Tuple(len)))
+        self.0
+            .deserialize_tuple(len, Wrap::new(v, Expect::Tuple(len)))
     }
 
     #[inline]
@@ -480,8 +482,8 @@ mod tests {
 
     #[test]
     fn the_refusal_reaches_every_depth() {
-        let ok: Outer = json(r#"{"p": {"x": 1, "y": 2}, "ps": [{"x": 3, "y": 4}], "w": [1, 2]}"#)
-            .unwrap();
+        let ok: Outer =
+            json(r#"{"p": {"x": 1, "y": 2}, "ps": [{"x": 3, "y": 4}], "w": [1, 2]}"#).unwrap();
         assert_eq!(ok.ps[0], P { x: 3.0, y: 4.0 });
         for bad in [
             r#"{"p": [1, 2], "ps": [], "w": null}"#,

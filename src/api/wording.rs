@@ -162,7 +162,10 @@ pub fn word(msg: &str, field: Option<&str>, malformed: bool) -> Worded {
                 unit_hint(e, field),
                 cbor_type_words(found)
             ),
-            None => format!("found {}, which this field does not take", cbor_type_words(found)),
+            None => format!(
+                "found {}, which this field does not take",
+                cbor_type_words(found)
+            ),
         };
         return plain(Mistake::WrongType, detail);
     }
@@ -283,9 +286,7 @@ fn cbor_type_words(t: &str) -> String {
         "bool" => "a boolean".into(),
         "null" | "undefined" => "null".into(),
         "f16" | "f32" | "f64" => "a number".into(),
-        "u8" | "u16" | "u32" | "u64" | "i8" | "i16" | "i32" | "i64" | "int" => {
-            "an integer".into()
-        }
+        "u8" | "u16" | "u32" | "u64" | "i8" | "i16" | "i32" | "i64" | "int" => "an integer".into(),
         "tag" => "a tagged value".into(),
         other => format!("a CBOR {}", scrub(other)),
     }
@@ -421,13 +422,19 @@ mod tests {
             false,
         );
         assert_eq!(w.field.as_deref(), Some("yaw"));
-        assert_eq!(w.detail, "`yaw` is not a field here; the fields are x_mm, y_mm");
+        assert_eq!(
+            w.detail,
+            "`yaw` is not a field here; the fields are x_mm, y_mm"
+        );
     }
 
     #[test]
     fn scrub_leaves_no_rust_type_names() {
         let s = scrub("expected f64, struct ScanDto or Vec<u32>.");
         assert!(!names_a_rust_type(&s), "{s}");
-        assert_eq!(scrub("expected value at line 1 column 1"), "expected value at line 1 column 1");
+        assert_eq!(
+            scrub("expected value at line 1 column 1"),
+            "expected value at line 1 column 1"
+        );
     }
 }

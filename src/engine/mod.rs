@@ -311,7 +311,11 @@ fn check_config(cfg: &LocateConfig) -> Result<(), LocateError> {
             );
         }
     }
-    if let Some(PosePrior::Calibrated { covariance, residual }) = &cfg.pose_prior {
+    if let Some(PosePrior::Calibrated {
+        covariance,
+        residual,
+    }) = &cfg.pose_prior
+    {
         let covariance: &nalgebra::Matrix6<f64> = covariance;
         let symmetric = (covariance - covariance.transpose()).abs().max()
             <= 1e-9 * covariance.abs().max().max(1e-300);

@@ -448,7 +448,11 @@ mod tests {
                     ..pose
                 };
                 let fd = (up.to_world(q, 170.0) - dn.to_world(q, 170.0)) / (2.0 * h);
-                assert!((fd - jp.column(k)).norm() < 1e-5, "param {k}: {fd} vs {}", jp.column(k));
+                assert!(
+                    (fd - jp.column(k)).norm() < 1e-5,
+                    "param {k}: {fd} vs {}",
+                    jp.column(k)
+                );
             }
             let fd = (RigPose {
                 yaw_rad: pose.yaw_rad + h,
@@ -463,7 +467,8 @@ mod tests {
                 / (2.0 * h);
             assert!((fd - pose.jacobian_yaw(q)).norm() < 1e-5);
             let jc = pose.jacobian_centre();
-            let fd = (pose.to_world([q[0] + h, q[1]], 170.0) - pose.to_world([q[0] - h, q[1]], 170.0))
+            let fd = (pose.to_world([q[0] + h, q[1]], 170.0)
+                - pose.to_world([q[0] - h, q[1]], 170.0))
                 / (2.0 * h);
             assert!((fd - jc.column(0)).norm() < 1e-6);
         }
@@ -482,7 +487,14 @@ mod tests {
         };
         // a correlated calibration covariance: A A^T
         let a = Matrix6::from_fn(|i, j| {
-            let s = [0.3, 0.2, 0.4, 0.3f64.to_radians(), 0.1f64.to_radians(), 0.1f64.to_radians()];
+            let s = [
+                0.3,
+                0.2,
+                0.4,
+                0.3f64.to_radians(),
+                0.1f64.to_radians(),
+                0.1f64.to_radians(),
+            ];
             if i == j {
                 s[i]
             } else if j < i {
@@ -537,7 +549,12 @@ mod tests {
             / (n - 1) as f64;
         for i in 0..3 {
             let rel = (got[(i, i)] - want[(i, i)]).abs() / want[(i, i)];
-            assert!(rel < 0.04, "axis {i}: mc {} vs propagated {}", got[(i, i)], want[(i, i)]);
+            assert!(
+                rel < 0.04,
+                "axis {i}: mc {} vs propagated {}",
+                got[(i, i)],
+                want[(i, i)]
+            );
         }
         // the mean moved by the correction, not by the noise
         assert!((m - pose.to_world(q, 170.0)).norm() < 0.05);
@@ -564,12 +581,24 @@ mod tests {
         let b = propagate(&pose, q, &cov_s, None, &prior);
         assert_eq!(b.dominant(), UncertaintySource::YawPrior);
         let s = b.sigmas_mm();
-        let yaw = s.iter().find(|x| x.0 == UncertaintySource::YawPrior).unwrap().1;
+        let yaw = s
+            .iter()
+            .find(|x| x.0 == UncertaintySource::YawPrior)
+            .unwrap()
+            .1;
         // 1° at 305 mm: 5.3 mm sideways
         assert!(close(yaw, 305.0 * 1f64.to_radians(), 0.05), "{yaw}");
-        let tilt = s.iter().find(|x| x.0 == UncertaintySource::TiltPrior).unwrap().1;
+        let tilt = s
+            .iter()
+            .find(|x| x.0 == UncertaintySource::TiltPrior)
+            .unwrap()
+            .1;
         assert!(close(tilt, 305.0 * 0.2f64.to_radians(), 0.01), "{tilt}");
-        let pos = s.iter().find(|x| x.0 == UncertaintySource::PositionPrior).unwrap().1;
+        let pos = s
+            .iter()
+            .find(|x| x.0 == UncertaintySource::PositionPrior)
+            .unwrap()
+            .1;
         assert!(close(pos, 3f64.sqrt(), 1e-9), "{pos}");
         // a measured yaw replaces the yaw prior
         let b = propagate(&pose, q, &cov_s, Some(0.01f64.to_radians().powi(2)), &prior);

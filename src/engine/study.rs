@@ -3,17 +3,22 @@
 //! Pure and deterministic per seed; `tests/engine_calibration.rs` asserts
 //! on it and `examples/reliability.rs` draws its diagram.
 
-use super::{metrics as figures};
-use figures::{reliability, ReliabilityBin};
+use super::metrics as figures;
 use super::sim::Scene;
 use super::{locate, LocateConfig, LocateError, Reference};
+use figures::{reliability, ReliabilityBin};
 use std::ops::Range;
 
 /// The tolerances the study asks about (mm).
 pub const TOLERANCES_MM: [f64; 3] = [0.5, 1.0, 2.0];
 
 /// The range bands of the tables (mm).
-pub const BANDS_MM: [(f64, f64); 4] = [(250.0, 400.0), (400.0, 500.0), (500.0, 700.0), (700.0, 900.0)];
+pub const BANDS_MM: [(f64, f64); 4] = [
+    (250.0, 400.0),
+    (400.0, 500.0),
+    (500.0, 700.0),
+    (700.0, 900.0),
+];
 
 /// One scene's outcome.
 #[derive(Debug, Clone, PartialEq)]
@@ -63,8 +68,8 @@ pub fn run(seeds: Range<u64>) -> Vec<Record> {
                         .map(|i| (l.center_mm[i] - truth.center_mm[i]).powi(2))
                         .sum::<f64>()
                         .sqrt();
-                    let conf = TOLERANCES_MM
-                        .map(|t| super::prob::prob_within_ball(&l.covariance, t));
+                    let conf =
+                        TOLERANCES_MM.map(|t| super::prob::prob_within_ball(&l.covariance, t));
                     Ok((err, conf))
                 }
                 Err(LocateError::PortNotFound(why)) => Err(why.to_string()),

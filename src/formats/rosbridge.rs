@@ -129,8 +129,8 @@ fn message_to_rotation(
         ));
     }
 
-    let ranges =
-        array(n, msg, prefix, "ranges")?.ok_or_else(|| FormatError::at(n, col("ranges"), "missing"))?;
+    let ranges = array(n, msg, prefix, "ranges")?
+        .ok_or_else(|| FormatError::at(n, col("ranges"), "missing"))?;
     let intensities = match array(n, msg, prefix, "intensities")? {
         Some(v) if !v.is_empty() => Some(v),
         _ => None,
@@ -208,7 +208,10 @@ fn message_to_rotation(
 }
 
 /// The `msg` of a rosbridge envelope (`op` must be `"publish"`).
-fn rosbridge_msg(n: usize, envelope: &Map<String, Value>) -> Result<&Map<String, Value>, FormatError> {
+fn rosbridge_msg(
+    n: usize,
+    envelope: &Map<String, Value>,
+) -> Result<&Map<String, Value>, FormatError> {
     match envelope.get("op") {
         Some(Value::String(op)) if op == "publish" => {}
         Some(other) => {
@@ -401,8 +404,8 @@ mod tests {
     #[test]
     fn a_bare_laserscan_reads_as_its_rosbridge_message() {
         let wrapped = parse_rosbridge(SCAN.as_bytes(), 320.0, AngleDirection::Cw).unwrap();
-        let bare = parse_rosbridge(bare_messages(SCAN).as_bytes(), 320.0, AngleDirection::Cw)
-            .unwrap();
+        let bare =
+            parse_rosbridge(bare_messages(SCAN).as_bytes(), 320.0, AngleDirection::Cw).unwrap();
         assert_eq!(bare, wrapped);
         // a mixed stream too, and bare errors name the field without `msg.`
         let mixed = format!("{}\n{MSG}", bare_messages(MSG));
@@ -412,7 +415,9 @@ mod tests {
                 .len(),
             2
         );
-        let e = err(r#"{"angle_min":0.0,"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[1.0,"x"]}"#);
+        let e = err(
+            r#"{"angle_min":0.0,"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[1.0,"x"]}"#,
+        );
         assert_eq!(e.column.as_deref(), Some("ranges[1]"), "{e}");
         let e = err(r#"{"angle_increment":0.5,"range_min":0.1,"range_max":10.0,"ranges":[]}"#);
         assert_eq!(e.column.as_deref(), Some("angle_min"), "{e}");

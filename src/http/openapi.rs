@@ -73,7 +73,10 @@ impl utoipa::Modify for CsvPoseParams {
                 "y_mm" => "The scanner's optical centre, world y (mm).",
                 "yaw_deg" => "World bearing of the scanner's 0° mark, counter-clockwise from +x.",
                 "angle_direction" => {
-                    p.description = Some("`cw` (RPLIDAR, default) or `ccw`. Optional, for a `text/csv` body only.".into());
+                    p.description = Some(
+                        "`cw` (RPLIDAR, default) or `ccw`. Optional, for a `text/csv` body only."
+                            .into(),
+                    );
                     continue;
                 }
                 _ => continue,

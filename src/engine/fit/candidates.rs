@@ -55,7 +55,8 @@ pub(super) fn merge_stacked(mut comps: Vec<Component>, max_gap: usize) -> Vec<Co
                 let (a, b) = (&comps[i], &comps[j]);
                 let overlap = wrap180(a.center_deg - b.center_deg).abs()
                     < a.half_span_deg.min(b.half_span_deg);
-                let gap_ok = b.row_lo <= a.row_hi + max_gap + 1 && a.row_lo <= b.row_hi + max_gap + 1;
+                let gap_ok =
+                    b.row_lo <= a.row_hi + max_gap + 1 && a.row_lo <= b.row_hi + max_gap + 1;
                 if overlap && gap_ok {
                     let b = comps.swap_remove(j);
                     let mut cells = std::mem::take(&mut comps[i].cells);
@@ -216,7 +217,11 @@ mod tests {
         let c = components(&g);
         assert_eq!(c.len(), 1);
         assert_eq!((c[0].row_lo, c[0].row_hi, c[0].cells.len()), (3, 8, 6 * 5));
-        assert!(c[0].center_deg < 0.6 || c[0].center_deg > 359.4, "{}", c[0].center_deg);
+        assert!(
+            c[0].center_deg < 0.6 || c[0].center_deg > 359.4,
+            "{}",
+            c[0].center_deg
+        );
         assert!((c[0].half_span_deg - 2.5).abs() < 1e-6);
         // two separate holes are two components
         let g = grid(12, |r, b| (3..=8).contains(&r) && (b == 100 || b == 200));
@@ -226,14 +231,18 @@ mod tests {
     #[test]
     fn strips_of_one_port_are_merged() {
         // rows 3-4 and 7-9 over bins 10-12, a gap of two rows: one hole
-        let g = grid(12, |r, b| ((3..=4).contains(&r) || (7..=9).contains(&r)) && (10..=12).contains(&b));
+        let g = grid(12, |r, b| {
+            ((3..=4).contains(&r) || (7..=9).contains(&r)) && (10..=12).contains(&b)
+        });
         assert_eq!(components(&g).len(), 2);
         let m = merge_stacked(components(&g), 2);
         assert_eq!(m.len(), 1);
         assert_eq!((m[0].row_lo, m[0].row_hi, m[0].cells.len()), (3, 9, 15));
         // a gap of three rows, or other bins, is another hole
         assert_eq!(merge_stacked(components(&g), 1).len(), 2);
-        let g = grid(12, |r, b| (r <= 3 && (10..=12).contains(&b)) || (r >= 6 && (20..=22).contains(&b)));
+        let g = grid(12, |r, b| {
+            (r <= 3 && (10..=12).contains(&b)) || (r >= 6 && (20..=22).contains(&b))
+        });
         assert_eq!(merge_stacked(components(&g), 2).len(), 2);
     }
 
@@ -258,7 +267,9 @@ mod tests {
         assert!(screen(components(&g), &g, &rows[..12], &cfg, &mut why).is_empty());
         assert_eq!(why.into_reason(), NotFound::OutsideScannedHeights);
         // a slot much wider than high is no port
-        let g = grid(30, |r, b| (10..=13).contains(&r) && (150..=210).contains(&b));
+        let g = grid(30, |r, b| {
+            (10..=13).contains(&r) && (150..=210).contains(&b)
+        });
         let mut why = Reasons::default();
         assert!(screen(components(&g), &g, &rows, &cfg, &mut why).is_empty());
         assert!(matches!(why.into_reason(), NotFound::NotAPort(_)));

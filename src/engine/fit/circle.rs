@@ -148,7 +148,9 @@ mod tests {
         };
         let f = fit_port_circle(&ring(3.0, 170.0, 20.0, &zs), &cfg, &rows(&zs)).unwrap();
         let c = f.fit.circle;
-        assert!((c.cx - 3.0).abs() < 1e-6 && (c.cy - 170.0).abs() < 1e-6 && (c.r - 20.0).abs() < 1e-6);
+        assert!(
+            (c.cx - 3.0).abs() < 1e-6 && (c.cy - 170.0).abs() < 1e-6 && (c.r - 20.0).abs() < 1e-6
+        );
         assert!((f.unconstrained_r.unwrap() - 20.0).abs() < 1e-6);
     }
 
@@ -177,6 +179,9 @@ mod tests {
             .filter(|p| [160.0, 170.0, 180.0].contains(&p.y))
             .collect();
         let e = fit_port_circle(&sparse, &cfg, &rows(&zs)).err();
-        assert!(matches!(&e, Some(NotFound::NotAPort(m)) if m.contains("3 of the")), "{e:?}");
+        assert!(
+            matches!(&e, Some(NotFound::NotAPort(m)) if m.contains("3 of the")),
+            "{e:?}"
+        );
     }
 }

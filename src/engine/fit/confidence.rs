@@ -59,7 +59,10 @@ pub(super) fn to_location(
     let cov = budget.total();
     let in_plane = {
         let b = nalgebra::Matrix3x2::from_columns(&[t_w, Vector3::z()]);
-        (b.transpose() * cov * b).symmetric_eigen().eigenvalues.max()
+        (b.transpose() * cov * b)
+            .symmetric_eigen()
+            .eigenvalues
+            .max()
     };
     let confidence = prob_within_ball(&cov, cfg.tolerance_mm);
 

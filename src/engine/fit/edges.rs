@@ -47,7 +47,12 @@ pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64,
     let mut best_ks: Vec<usize> = Vec::new();
     let (mut wrong_before, mut wrong_after) = (0usize, total_after_wrong);
     // split positions 0..=n: before pts[k], the last one after every point
-    for (k, p) in pts.iter().map(Some).chain(std::iter::once(None)).enumerate() {
+    for (k, p) in pts
+        .iter()
+        .map(Some)
+        .chain(std::iter::once(None))
+        .enumerate()
+    {
         let cost = wrong_before + wrong_after;
         if cost < best {
             best = cost;
@@ -166,8 +171,8 @@ pub(super) fn edge_points(
         });
     }
     // the beam's footprint at the wall: the edge lies somewhere within it
-    let footprint = wall.dist * (p.beam_divergence_deg.to_radians() / 2.0).tan()
-        * p.footprint_sigma_fraction;
+    let footprint =
+        wall.dist * (p.beam_divergence_deg.to_radians() / 2.0).tan() * p.footprint_sigma_fraction;
     let mut points = Vec::new();
     let mut rows_with_edges = 0;
     for e in &edges {
@@ -199,7 +204,8 @@ mod tests {
     #[test]
     fn the_split_is_midway_in_the_gap() {
         // wall at 0..4, hole from 5: the edge is at 4.5, sigma gap / sqrt 12
-        let seq: Vec<(f64, Class)> = [(0.0, W), (2.0, W), (4.0, W), (5.0, Hole), (7.0, Hole)].into();
+        let seq: Vec<(f64, Class)> =
+            [(0.0, W), (2.0, W), (4.0, W), (5.0, Hole), (7.0, Hole)].into();
         let (s, sd) = best_split(&seq, true).unwrap();
         assert_eq!(s, 4.5);
         assert!((sd - 1.0 / 12f64.sqrt()).abs() < 1e-12);

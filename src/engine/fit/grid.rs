@@ -510,8 +510,14 @@ mod tests {
 
     #[test]
     fn bins_and_intervals() {
-        assert_eq!((bin_of(0.0), bin_of(359.9), bin_of(360.0), bin_of(-0.5)), (0, 359, 0, 359));
-        assert_eq!((sample_bin(0.0), sample_bin(180.7), sample_bin(360.0)), (0, 180, 0));
+        assert_eq!(
+            (bin_of(0.0), bin_of(359.9), bin_of(360.0), bin_of(-0.5)),
+            (0, 359, 0, 359)
+        );
+        assert_eq!(
+            (sample_bin(0.0), sample_bin(180.7), sample_bin(360.0)),
+            (0, 180, 0)
+        );
         // an interval across 0° splits in two
         let iv = Intervals::new(2.0, 5.0);
         assert_eq!(iv.n, 2);
@@ -542,7 +548,10 @@ mod tests {
             for sign in [-1.0, 1.0] {
                 let want = (sign * a).to_radians().sin_cos();
                 let got = sin_cos_deg(sign, a);
-                assert_eq!((got.0.to_bits(), got.1.to_bits()), (want.0.to_bits(), want.1.to_bits()));
+                assert_eq!(
+                    (got.0.to_bits(), got.1.to_bits()),
+                    (want.0.to_bits(), want.1.to_bits())
+                );
             }
         }
     }
@@ -555,7 +564,13 @@ mod tests {
                 let angle_deg: Vec<f64> = (0..720).map(|k| k as f64 * 0.5).collect();
                 let distance_mm = angle_deg
                     .iter()
-                    .map(|&a| if (3..=6).contains(&r) && (170.0..176.0).contains(&a) { 0.0 } else { 300.0 })
+                    .map(|&a| {
+                        if (3..=6).contains(&r) && (170.0..176.0).contains(&a) {
+                            0.0
+                        } else {
+                            300.0
+                        }
+                    })
                     .collect();
                 Rotation {
                     z_mm: r as f64 * 2.0,
@@ -599,6 +614,8 @@ mod tests {
         // rows 2, 3 and 4; 169..=175 at 0.5° steps: 13 samples each
         assert_eq!(near.len(), 3 * 13);
         assert_eq!(near.iter().filter(|s| s.range.is_none()).count(), 2 * 11);
-        assert!(near.iter().all(|s| (s.theta + 172f64.to_radians()).abs() <= 3.01f64.to_radians()));
+        assert!(near
+            .iter()
+            .all(|s| (s.theta + 172f64.to_radians()).abs() <= 3.01f64.to_radians()));
     }
 }

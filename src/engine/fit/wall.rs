@@ -43,7 +43,12 @@ impl Wall {
 
 /// Sensor-frame points of the valid samples near an angle, leaving out
 /// hole cells and their neighbours (edge pixels bias a wall fit).
-pub(super) fn wall_points(sm: &mut Samples, grid: &Grid, center_deg: f64, half_deg: f64) -> Vec<(f64, f64)> {
+pub(super) fn wall_points(
+    sm: &mut Samples,
+    grid: &Grid,
+    center_deg: f64,
+    half_deg: f64,
+) -> Vec<(f64, f64)> {
     let scan = sm.scan;
     let sign = scan.sensor.direction.sign();
     let iv = Intervals::new(center_deg, half_deg);
@@ -232,14 +237,38 @@ mod tests {
             range,
             row: 0,
         };
-        let mut near: Vec<Near> = (0..40).map(|k| sample(-10.0 + k as f64 * 0.1, Some(300.0))).collect();
-        let right: Vec<Near> = (0..40).map(|k| sample(6.0 + k as f64 * 0.1, Some(300.0))).collect();
+        let mut near: Vec<Near> = (0..40)
+            .map(|k| sample(-10.0 + k as f64 * 0.1, Some(300.0)))
+            .collect();
+        let right: Vec<Near> = (0..40)
+            .map(|k| sample(6.0 + k as f64 * 0.1, Some(300.0)))
+            .collect();
         let ranges = vec![300.0; 80];
-        assert!(!framed_on_both_sides(&near, &ranges[..40], 0.0, 5f64.to_radians(), 4.0));
+        assert!(!framed_on_both_sides(
+            &near,
+            &ranges[..40],
+            0.0,
+            5f64.to_radians(),
+            4.0
+        ));
         near.extend(right);
-        assert!(framed_on_both_sides(&near, &ranges, 0.0, 5f64.to_radians(), 4.0));
+        assert!(framed_on_both_sides(
+            &near,
+            &ranges,
+            0.0,
+            5f64.to_radians(),
+            4.0
+        ));
         // the right side's returns far behind the wall are not wall
-        let far: Vec<f64> = (0..80).map(|k| if k < 40 { 300.0 } else { 360.0 }).collect();
-        assert!(!framed_on_both_sides(&near, &far, 0.0, 5f64.to_radians(), 4.0));
+        let far: Vec<f64> = (0..80)
+            .map(|k| if k < 40 { 300.0 } else { 360.0 })
+            .collect();
+        assert!(!framed_on_both_sides(
+            &near,
+            &far,
+            0.0,
+            5f64.to_radians(),
+            4.0
+        ));
     }
 }
