@@ -573,6 +573,16 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     }
     assert!((radius - answer["radius_mm"].as_f64().unwrap()).abs() <= 0.0051);
     assert!((uncertainty - answer["uncertainty_mm"].as_f64().unwrap()).abs() <= 0.0051);
+    // and it says what dominates the uncertainty, as the reply does
+    let dominant = answer["diagnostics"]["fit"]["dominant_uncertainty"]
+        .as_str()
+        .expect("the fit names its dominant uncertainty")
+        .replace('_', " ");
+    let sub = b.text("#answer-uncertainty .sub").await;
+    assert!(
+        sub.contains(&dominant),
+        "{sub:?} does not name {dominant:?}"
+    );
     let conf = answer["confidence"].as_f64().unwrap() * 100.0;
     assert!(
         (confidence - conf).abs() <= 0.051 || (conf > 99.9 && confidence >= 99.9),

@@ -655,7 +655,11 @@
     stat('answer-radius', fmt(body.radius_mm, 2) + ' mm',
       typeof body.radius_sigma_mm === 'number' ? '± ' + fmt(body.radius_sigma_mm, 2) + ' mm' : null);
     $('#answer-radius').dataset.value = body.radius_mm;
-    stat('answer-uncertainty', fmt(body.uncertainty_mm, 2) + ' mm', '1σ, worst axis');
+    // the reply says what dominates the uncertainty (a pose prior, the fit, …)
+    const fitDiag = body.diagnostics && body.diagnostics.fit;
+    const dominant = fitDiag && fitDiag.dominant_uncertainty
+      ? ' · mostly ' + String(fitDiag.dominant_uncertainty).replace(/_/g, ' ') : '';
+    stat('answer-uncertainty', fmt(body.uncertainty_mm, 2) + ' mm', '1σ, worst axis' + dominant);
     $('#answer-uncertainty').dataset.value = body.uncertainty_mm;
     const tol = typeof body.tolerance_mm === 'number' ? body.tolerance_mm : req.tolerance_mm;
     stat('answer-confidence', pct(body.confidence),
