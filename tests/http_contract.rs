@@ -660,7 +660,13 @@ async fn a_table_of_mistakes_gets_problems_in_the_clients_words() {
         if let Some(fd) = c.field_detail {
             assert_eq!(v["errors"][0]["detail"], fd, "{what}: {v}");
         }
-        assert!(!names_a_rust_type(&v.to_string()), "{what}: {v}");
+        // the words a client reads (not the random `instance` id, which can
+        // hold "f32" or "u16" by chance)
+        let mut words = details(&v);
+        words.push(v["title"].as_str().unwrap_or("").to_string());
+        for w in words {
+            assert!(!names_a_rust_type(&w), "{what}: {w:?} in {v}");
+        }
     }
     // malformed JSON and a wrong field have different titles
     assert_ne!(Kind::InvalidJson.title(), Kind::InvalidBody.title());
