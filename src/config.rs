@@ -30,6 +30,34 @@ pub struct Config {
     pub results_fsync: bool,
     /// The console's banner shows below this confidence.
     pub low_confidence: f64,
+    /// The Modbus TCP face for PLCs; off unless `modbus.addr` is set.
+    pub modbus: Modbus,
+}
+
+/// The Modbus TCP face (src/modbus/).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Modbus {
+    /// Where it listens; `None`: off.
+    pub addr: Option<SocketAddr>,
+    /// Client IPs or CIDRs that may connect; empty: loopback clients only.
+    /// A non-loopback `addr` needs it.
+    pub allow_hosts: Vec<ipnet::IpNet>,
+    pub max_connections: usize,
+    pub idle_timeout: Duration,
+    /// A PLC locate that takes longer answers status −5.
+    pub locate_timeout: Duration,
+}
+
+impl Default for Modbus {
+    fn default() -> Self {
+        Modbus {
+            addr: None,
+            allow_hosts: Vec::new(),
+            max_connections: 8,
+            idle_timeout: Duration::from_secs(60),
+            locate_timeout: Duration::from_secs(30),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default)]
@@ -163,6 +191,7 @@ impl Default for Config {
             results_store_inline_scans: true,
             results_fsync: false,
             low_confidence: 0.9,
+            modbus: Modbus::default(),
         }
     }
 }

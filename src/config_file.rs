@@ -28,6 +28,19 @@ pub struct FileConfig {
     pub results: FileResults,
     #[serde(default)]
     pub console: FileConsole,
+    #[serde(default)]
+    pub modbus: FileModbus,
+}
+
+/// `[modbus]`: the Modbus TCP face for PLCs.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileModbus {
+    pub addr: Option<String>,
+    pub allow_hosts: Option<Vec<String>>,
+    pub max_connections: Option<usize>,
+    pub idle_timeout_ms: Option<u64>,
+    pub locate_timeout_ms: Option<u64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -117,6 +130,8 @@ pub struct Overrides {
     pub job_lease_ms: Option<u64>,
     pub callback_allow_hosts: Option<Vec<String>>,
     pub retention_days: Option<u64>,
+    pub modbus_addr: Option<String>,
+    pub modbus_allow_hosts: Option<Vec<String>>,
 }
 
 fn ms(v: u64) -> Duration {
@@ -208,6 +223,36 @@ pub fn load(file: Option<&Path>, o: &Overrides) -> Result<Config, ConfigError> {
     if let Some(v) = f.console.low_confidence {
         c.low_confidence = v;
     }
+    if let Some(a) = o.modbus_addr.clone().or(f.modbus.addr) {
+        c.modbus.addr =
+            Some(a.parse().map_err(|_| {
+                ConfigError::Invalid(format!("modbus addr: {a:?} is not host:port"))
+            })?);
+    }
+    if let Some(hosts) = o.modbus_allow_hosts.clone().or(f.modbus.allow_hosts) {
+        c.modbus.allow_hosts = hosts
+            .iter()
+            .map(|h| {
+                let h = h.trim();
+                h.parse::<ipnet::IpNet>()
+                    .or_else(|_| h.parse::<std::net::IpAddr>().map(ipnet::IpNet::from))
+                    .map_err(|_| {
+                        ConfigError::Invalid(format!(
+                            "modbus allow_hosts: {h:?} is neither an IP address nor a CIDR"
+                        ))
+                    })
+            })
+            .collect::<Result<_, _>>()?;
+    }
+    if let Some(n) = f.modbus.max_connections {
+        c.modbus.max_connections = n;
+    }
+    if let Some(v) = f.modbus.idle_timeout_ms {
+        c.modbus.idle_timeout = ms(v);
+    }
+    if let Some(v) = f.modbus.locate_timeout_ms {
+        c.modbus.locate_timeout = ms(v);
+    }
     validate(&c)?;
     Ok(c)
 }
@@ -230,6 +275,19 @@ pub fn validate(c: &Config) -> Result<(), ConfigError> {
     }
     if j.heartbeat >= j.lease {
         return bad("jobs.heartbeat_ms must be below jobs.lease_ms".into());
+    }
+    if let Some(a) = c.modbus.addr {
+        if !a.ip().is_loopback() && c.modbus.allow_hosts.is_empty() {
+            return bad(format!(
+                "modbus addr {a} is not loopback: Modbus has no authentication, so give --modbus-allow-hosts (client IPs or CIDRs)"
+            ));
+        }
+        if c.modbus.max_connections == 0 {
+            return bad("modbus.max_connections must be positive".into());
+        }
+        if c.modbus.idle_timeout < Duration::from_secs(1) {
+            return bad("modbus.idle_timeout_ms must be at least 1000".into());
+        }
     }
     if !(0.0..=1.0).contains(&c.low_confidence) {
         return bad("console.low_confidence must be in [0, 1]".into());

@@ -71,6 +71,13 @@ struct ServeArgs {
     /// Hosts a job's callback_url may name (comma-separated; default: none, callbacks refused).
     #[arg(long, env = "PORTLOC_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
     callback_allow_hosts: Option<Vec<String>>,
+    /// Serve the Modbus TCP face for PLCs on host:port, e.g. 127.0.0.1:5020 (default: off).
+    #[arg(long, env = "PORTLOC_MODBUS_ADDR")]
+    modbus_addr: Option<String>,
+    /// Client IPs or CIDRs that may connect to the Modbus face (comma-separated; default: none,
+    /// loopback clients only). Required with a non-loopback --modbus-addr: Modbus has no authentication.
+    #[arg(long, env = "PORTLOC_MODBUS_ALLOW_HOSTS", value_delimiter = ',')]
+    modbus_allow_hosts: Option<Vec<String>>,
 }
 
 #[derive(Subcommand)]
@@ -168,6 +175,8 @@ fn serve(a: ServeArgs) -> ExitCode {
         job_lease_ms: a.job_lease_ms,
         callback_allow_hosts: a.callback_allow_hosts,
         retention_days: a.retention_days,
+        modbus_addr: a.modbus_addr,
+        modbus_allow_hosts: a.modbus_allow_hosts,
     };
     let cfg: Config = match portloc::config_file::load(a.config.as_deref(), &overrides) {
         Ok(c) => c,

@@ -29,11 +29,14 @@ pub enum Kind {
     Conflict,
     IdempotencyMismatch,
     StorageUnavailable,
+    PlcNumberTaken,
+    CalibrationFailed,
+    CalibrationStale,
     Internal,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 21] = [
+    pub const ALL: [Kind; 24] = [
         Kind::InvalidJson,
         Kind::InvalidCbor,
         Kind::InvalidBody,
@@ -54,6 +57,9 @@ impl Kind {
         Kind::Conflict,
         Kind::IdempotencyMismatch,
         Kind::StorageUnavailable,
+        Kind::PlcNumberTaken,
+        Kind::CalibrationFailed,
+        Kind::CalibrationStale,
         Kind::Internal,
     ];
 
@@ -79,6 +85,9 @@ impl Kind {
             Kind::Conflict => "conflict",
             Kind::IdempotencyMismatch => "idempotency-mismatch",
             Kind::StorageUnavailable => "storage-unavailable",
+            Kind::PlcNumberTaken => "plc-number-taken",
+            Kind::CalibrationFailed => "calibration-failed",
+            Kind::CalibrationStale => "calibration-stale",
             Kind::Internal => "internal",
         }
     }
@@ -98,7 +107,8 @@ impl Kind {
             Kind::ValidationFailed
             | Kind::PortNotFound
             | Kind::ReferenceNotFound
-            | Kind::IdempotencyMismatch => 422,
+            | Kind::IdempotencyMismatch
+            | Kind::CalibrationFailed => 422,
             Kind::PayloadTooLarge => 413,
             Kind::NotFound => 404,
             Kind::MethodNotAllowed => 405,
@@ -107,7 +117,7 @@ impl Kind {
             Kind::TooManyRequests => 429,
             Kind::Overloaded | Kind::StorageUnavailable => 503,
             Kind::Timeout => 408,
-            Kind::Conflict => 409,
+            Kind::Conflict | Kind::PlcNumberTaken | Kind::CalibrationStale => 409,
             Kind::Internal => 500,
         }
     }
@@ -136,6 +146,9 @@ impl Kind {
             Kind::Conflict => "A request with this idempotency key is still being processed",
             Kind::IdempotencyMismatch => "The idempotency key was used with a different body",
             Kind::StorageUnavailable => "Storage is unavailable",
+            Kind::PlcNumberTaken => "Another bay already has this plc_number",
+            Kind::CalibrationFailed => "The calibration failed and was not applied",
+            Kind::CalibrationStale => "The calibration was measured against an earlier sensor pose",
             Kind::Internal => "Internal error",
         }
     }
@@ -162,6 +175,9 @@ impl Kind {
             Kind::Conflict => "The first request with this Idempotency-Key has not finished yet.",
             Kind::IdempotencyMismatch => "An Idempotency-Key is bound to the body first sent with it.",
             Kind::StorageUnavailable => "The database cannot be reached; locate with an inline scan still works.",
+            Kind::PlcNumberTaken => "A PLC addresses a bay by its plc_number, so it is unique among bays: `detail` names the bay that has it. Pick another, or free it on that bay first.",
+            Kind::CalibrationFailed => "A calibration run could not give a correction worth applying: fewer than 3 usable positions, a position whose port was not found, or residuals (one position's or all of them) larger than the positions' uncertainty explains. `detail` names the position; `pointer` points at it in the calibration request. A failed calibration is never applied.",
+            Kind::CalibrationStale => "The calibration was measured while the bay had another nominal sensor pose, so it cannot be applied to the pose the bay has now. Run a new calibration.",
             Kind::Internal => "A bug: please report it with the request id.",
         }
     }

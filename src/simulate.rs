@@ -189,6 +189,7 @@ pub fn request(o: &SceneOptions, seed: u64) -> Result<(LocateRequest, TruthDto),
     let req = LocateRequest {
         scan: Some(ScanDto::from(&scan)),
         capture_id: None,
+        bay: None,
         method: None,
         port: Some(PortDto {
             window_deg: if o.no_window {

@@ -376,6 +376,7 @@ fn decoded(scan: &Option<portloc::storage::StoredScan>) -> Option<Scan> {
 async fn put(h: &Harness, body: &[u8]) -> String {
     let capture = NewCapture {
         scan: EncodedScan::encode(&scan_from(body)),
+        bay_id: None,
     };
     h.storage
         .put_capture(capture)
@@ -410,6 +411,7 @@ async fn capture_round_trip(h: &Harness) {
         .storage
         .put_capture(NewCapture {
             scan: encoded.clone(),
+            bay_id: None,
         })
         .await
         .unwrap();
@@ -508,7 +510,11 @@ async fn capture_pagination(h: &Harness) {
     let mut cursor: Option<String> = None;
     let mut pages = 0;
     loop {
-        let page = h.storage.list_captures(cursor.as_deref(), 3).await.unwrap();
+        let page = h
+            .storage
+            .list_captures(cursor.as_deref(), 3, None)
+            .await
+            .unwrap();
         pages += 1;
         assert!(page.items.len() <= 3);
         seen.extend(page.items.iter().map(|m| m.id.clone()));
@@ -520,13 +526,13 @@ async fn capture_pagination(h: &Harness) {
     assert_eq!(pages, 3);
     assert_eq!(seen, expected, "newest first, every capture once");
 
-    let all = h.storage.list_captures(None, 1000).await.unwrap();
+    let all = h.storage.list_captures(None, 1000, None).await.unwrap();
     assert_eq!(all.items.len(), 7);
     assert!(all.next_cursor.is_none());
     for bad in ["nonsense", "00", ""] {
         assert!(
             matches!(
-                h.storage.list_captures(Some(bad), 3).await,
+                h.storage.list_captures(Some(bad), 3, None).await,
                 Err(StorageError::InvalidCursor)
             ),
             "{bad:?}"
@@ -534,7 +540,7 @@ async fn capture_pagination(h: &Harness) {
     }
     for limit in [0, 1001] {
         assert!(matches!(
-            h.storage.list_captures(None, limit).await,
+            h.storage.list_captures(None, limit, None).await,
             Err(StorageError::InvalidArgument(_))
         ));
     }
@@ -584,6 +590,7 @@ async fn capture_writes_are_atomic(h: &Harness) {
             storage
                 .put_capture(NewCapture {
                     scan: EncodedScan::encode(&scan_from(&body)),
+                    bay_id: None,
                 })
                 .await
         });
@@ -601,7 +608,7 @@ async fn capture_writes_are_atomic(h: &Harness) {
             finished.insert(meta.id);
         }
     }
-    let listed = h.storage.list_captures(None, 1000).await.unwrap();
+    let listed = h.storage.list_captures(None, 1000, None).await.unwrap();
     let listed_ids: HashSet<String> = listed.items.iter().map(|m| m.id.clone()).collect();
     assert!(
         finished.is_subset(&listed_ids),
@@ -1693,7 +1700,7 @@ async fn result_pagination_and_since(h: &Harness) {
     put(h, b"b").await;
     let captures_cursor = h
         .storage
-        .list_captures(None, 1)
+        .list_captures(None, 1, None)
         .await
         .unwrap()
         .next_cursor
@@ -2585,6 +2592,7 @@ async fn sqlite_file_lives_in_the_data_dir_in_wal_mode_and_persists() {
     let meta = storage
         .put_capture(NewCapture {
             scan: EncodedScan::encode(&scan_from(b"{\"a\":1}")),
+            bay_id: None,
         })
         .await
         .unwrap();

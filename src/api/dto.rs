@@ -163,7 +163,11 @@ pub struct LayerDto {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScanDto {
-    pub sensor: SensorDto,
+    /// The scanner's nominal pose at this slide position. Required, unless
+    /// the scan is located or stored through a bay, whose sensor it then
+    /// overrides.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorDto>,
     pub layers: Vec<LayerDto>,
 }
 
@@ -286,6 +290,10 @@ pub struct LocateRequest {
     /// Tunables of method "paper".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub paper: Option<PaperOptionsDto>,
+    /// Locate through this bay: it supplies the sensor and the settings
+    /// (the fields given here override them) and its calibration.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bay: Option<String>,
 }
 
 impl LocateRequest {
@@ -386,6 +394,27 @@ pub struct FitDiagnosticsDto {
     pub dominant_uncertainty: UncertaintySourceDto,
     /// Each source's share: the 3D 1-sigma (mm) it alone would cause.
     pub uncertainty_sources_mm: UncertaintySourcesDto,
+    /// The centre in the scanner's own frame, before the pose: what a
+    /// calibration is estimated from.
+    pub sensor_frame: SensorFrameDto,
+}
+
+/// The located centre in the scanner frame S (origin at the optical
+/// centre, x toward the 0° mark, y 90° counter-clockwise from it, z up).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SensorFrameDto {
+    /// The planar point (qx, qy) in S (mm).
+    pub q_mm: [f64; 2],
+    /// The slide height of the centre (mm).
+    pub z_c_mm: f64,
+    /// The fit's own covariance of (qx, qy, z_c) (mm², row-major 3×3),
+    /// without the pose's.
+    pub covariance_mm2: [[f64; 3]; 3],
+    /// The nominal optical centre this scan was taken at (world, mm).
+    pub sensor_x_mm: f64,
+    pub sensor_y_mm: f64,
+    /// The yaw was measured by the reference window.
+    pub yaw_measured: bool,
 }
 
 /// Where a part of the centre's uncertainty comes from.
@@ -492,7 +521,34 @@ pub struct LocateResponse {
     /// The stored result's id, when results are recorded.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub result_id: Option<String>,
+    /// The bay this locate went through, its revision and calibration.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bay: Option<BayRefDto>,
     pub diagnostics: DiagnosticsDto,
+}
+
+/// Whether a bay's calibration was applied to a locate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationStateDto {
+    /// The bay has no applied calibration: its nominal pose and the
+    /// uncalibrated pose sigmas were used.
+    None,
+    /// The calibration's correction and covariance were applied.
+    Applied,
+    /// The bay's calibration was measured against a sensor pose since
+    /// replaced: it was not applied.
+    Stale,
+}
+
+/// The bay a locate went through.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct BayRefDto {
+    pub id: String,
+    pub revision: u64,
+    /// The bay's calibration (applied or stale), if it has one.
+    pub calibration_id: Option<String>,
+    pub calibration_state: CalibrationStateDto,
 }
 
 impl LocateResponse {
@@ -522,27 +578,47 @@ impl From<engine::AngleDirection> for AngleDirectionDto {
     }
 }
 
-impl From<ScanDto> for engine::Scan {
-    /// Moves the sample vectors; nothing is copied.
-    fn from(s: ScanDto) -> Self {
-        let mut sensor = engine::SensorPose::new(
-            s.sensor.x_mm,
-            s.sensor.y_mm,
-            s.sensor.yaw_deg,
-            s.sensor.angle_direction.into(),
-        );
-        if let Some(y) = s.sensor.yaw_sigma_deg {
+impl From<&SensorDto> for engine::SensorPose {
+    fn from(s: &SensorDto) -> Self {
+        let mut sensor =
+            engine::SensorPose::new(s.x_mm, s.y_mm, s.yaw_deg, s.angle_direction.into());
+        if let Some(y) = s.yaw_sigma_deg {
             sensor.yaw_sigma_deg = y;
         }
-        if let Some(t) = s.sensor.tilt_sigma_deg {
+        if let Some(t) = s.tilt_sigma_deg {
             sensor.tilt_sigma_deg = t;
         }
-        if let Some(p) = s.sensor.position_sigma_mm {
+        if let Some(p) = s.position_sigma_mm {
             sensor.position_sigma_mm = p;
         }
+        sensor
+    }
+}
+
+impl ScanDto {
+    /// The domain scan, with `fallback` (a bay's sensor) where the scan
+    /// gives none; a problem at `{pointer}/sensor` when neither does.
+    /// Moves the sample vectors; nothing is copied.
+    pub fn into_scan(
+        self,
+        fallback: Option<&SensorDto>,
+        pointer: &str,
+    ) -> Result<engine::Scan, crate::problem::Problem> {
+        let Some(sensor) = self.sensor.as_ref().or(fallback) else {
+            return Err(crate::problem::Problem::at(
+                crate::problem::Kind::InvalidBody,
+                format!("{pointer}/sensor"),
+                "`sensor` is required (unless the scan goes through a bay)",
+            ));
+        };
+        let sensor = engine::SensorPose::from(sensor);
+        Ok(self.with_sensor(sensor))
+    }
+
+    fn with_sensor(self, sensor: engine::SensorPose) -> engine::Scan {
         engine::Scan {
             sensor,
-            rotations: s
+            rotations: self
                 .layers
                 .into_iter()
                 .map(|l| engine::Rotation {
@@ -560,7 +636,7 @@ impl From<&engine::Scan> for ScanDto {
     fn from(s: &engine::Scan) -> Self {
         let d = engine::SensorPose::new(0.0, 0.0, 0.0, engine::AngleDirection::Cw);
         ScanDto {
-            sensor: SensorDto {
+            sensor: Some(SensorDto {
                 x_mm: s.sensor.x_mm,
                 y_mm: s.sensor.y_mm,
                 yaw_deg: s.sensor.yaw_deg,
@@ -571,7 +647,7 @@ impl From<&engine::Scan> for ScanDto {
                     .then_some(s.sensor.tilt_sigma_deg),
                 position_sigma_mm: (s.sensor.position_sigma_mm != d.position_sigma_mm)
                     .then_some(s.sensor.position_sigma_mm),
-            },
+            }),
             layers: s
                 .rotations
                 .iter()
@@ -773,6 +849,8 @@ pub enum ResultSourceDto {
     Locate,
     /// A position of a job.
     Job,
+    /// A locate a PLC triggered over Modbus (a bay's newest capture).
+    Plc,
 }
 
 /// How a locate ended.

@@ -1,6 +1,7 @@
 //! Captures and jobs at the API boundary: request DTOs, validation, and the
 //! `PositionLocator` the job workers call. No axum here.
 
+use super::bays::{CalibrationJob, ResolvedBay};
 use super::dto::*;
 use crate::engine::{self, ScanLimits};
 use crate::jobs::{PositionError, PositionLocator, PositionRun};
@@ -43,6 +44,11 @@ pub struct JobRequest {
     /// POSTed the final job JSON when the job ends; its host must be on the allow-list.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub callback_url: Option<String>,
+    /// Locate every position through this bay (its sensor, settings and
+    /// calibration as they are when the job runs; the fields here override
+    /// its settings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bay: Option<String>,
 }
 
 impl JobRequest {
@@ -65,6 +71,7 @@ pub fn validate_job(
     req: &JobRequest,
     limits: ScanLimits,
     allow_hosts: &[String],
+    bay: Option<&ResolvedBay>,
 ) -> Result<(), Problem> {
     if req.positions.is_empty() || req.positions.len() > MAX_POSITIONS {
         return Err(Problem::at(
@@ -83,7 +90,10 @@ pub fn validate_job(
                 ))
             }
             (Some(s), None) => {
-                let scan: engine::Scan = s.clone().into();
+                let fallback = bay.map(|b| &b.settings.sensor);
+                let scan = s
+                    .clone()
+                    .into_scan(fallback, &format!("/positions/{i}/scan"))?;
                 scan.validate(&limits).map_err(|e| {
                     let mut segs = vec![format!("positions/{i}/scan")];
                     segs.extend(e.path.iter().cloned());
@@ -97,7 +107,11 @@ pub fn validate_job(
             _ => {}
         }
     }
-    let cfg = super::engine_config(&req.options(), limits);
+    let opts = match bay {
+        Some(b) => b.options_over(&req.options()),
+        None => req.options(),
+    };
+    let cfg = super::engine_config(&opts, limits);
     let probe = engine::Scan {
         sensor: engine::SensorPose::new(0.0, 0.0, 0.0, engine::AngleDirection::Cw),
         rotations: vec![engine::Rotation {
@@ -163,6 +177,19 @@ fn problem_value(p: &Problem) -> serde_json::Value {
 
 #[async_trait::async_trait]
 impl PositionLocator for ApiLocator {
+    async fn finish(
+        &self,
+        job_id: &str,
+        job_request: &serde_json::Value,
+        outcomes: &[Result<serde_json::Value, PositionError>],
+    ) -> Result<serde_json::Value, String> {
+        if CalibrationJob::is_calibration(job_request) {
+            self.finish_calibration(job_id, job_request, outcomes).await
+        } else {
+            Ok(crate::jobs::build_result(job_request, outcomes))
+        }
+    }
+
     async fn locate_position(
         &self,
         job_id: &str,
@@ -206,7 +233,13 @@ impl PositionLocator for ApiLocator {
             job_request["positions"][index]
                 .get("scan")
                 .and_then(|s| ScanDto::deserialize(s).ok())
-                .map(|s| crate::storage::EncodedScan::encode(&s.into()))
+                .and_then(|s| {
+                    let fallback = job_request
+                        .pointer("/settings/sensor")
+                        .and_then(|s| SensorDto::deserialize(s).ok());
+                    s.into_scan(fallback.as_ref(), "/scan").ok()
+                })
+                .map(|s| crate::storage::EncodedScan::encode(&s))
         } else {
             None
         };
@@ -232,27 +265,91 @@ impl PositionLocator for ApiLocator {
     }
 }
 
+/// What one position of a job is located with.
+struct PositionPlan {
+    scan: Option<ScanDto>,
+    capture_id: Option<String>,
+    opts: LocateOptions,
+    bay: Option<ResolvedBay>,
+}
+
 impl ApiLocator {
-    async fn locate_inner(
+    /// The bay of a locate job, as it is now.
+    async fn current_bay(&self, id: &str) -> Result<ResolvedBay, PositionError> {
+        match self.storage.get_bay(id).await {
+            Ok(Some(b)) => {
+                ResolvedBay::from_record(&b).map_err(|p| PositionError::Invalid(problem_value(&p)))
+            }
+            Ok(None) => Err(PositionError::Invalid(problem_value(&Problem::at(
+                Kind::NotFound,
+                "/bay",
+                format!("no bay {id:?}"),
+            )))),
+            Err(e) => Err(PositionError::Transient(e.to_string())),
+        }
+    }
+
+    async fn plan(
         &self,
         job_request: &serde_json::Value,
         index: usize,
-    ) -> Result<serde_json::Value, PositionError> {
-        let req: JobRequest = serde_json::from_value(job_request.clone()).map_err(|e| {
+    ) -> Result<PositionPlan, PositionError> {
+        let bad_request = |e: serde_json::Error| {
             PositionError::Invalid(problem_value(&Problem::new(
                 Kind::InvalidJson,
                 e.to_string(),
             )))
-        })?;
-        let pos = req.positions.get(index).ok_or_else(|| {
+        };
+        let no_position = || {
             PositionError::Invalid(problem_value(&Problem::at(
                 Kind::ValidationFailed,
                 "/positions",
                 "no such position",
             )))
-        })?;
-        let (scan, capture_id) = match (&pos.scan, &pos.capture_id) {
-            (Some(s), _) => (engine::Scan::from(s.clone()), None),
+        };
+        if CalibrationJob::is_calibration(job_request) {
+            let job: CalibrationJob =
+                serde_json::from_value(job_request.clone()).map_err(bad_request)?;
+            let pos = job.positions.get(index).ok_or_else(no_position)?.clone();
+            return Ok(PositionPlan {
+                scan: pos.scan,
+                capture_id: pos.capture_id,
+                opts: job.options(),
+                bay: Some(job.nominal_bay()),
+            });
+        }
+        let req: JobRequest = serde_json::from_value(job_request.clone()).map_err(bad_request)?;
+        let pos = req.positions.get(index).ok_or_else(no_position)?.clone();
+        let bay = match &req.bay {
+            Some(id) => Some(self.current_bay(id).await?),
+            None => None,
+        };
+        let opts = match &bay {
+            Some(b) => b.options_over(&req.options()),
+            None => req.options(),
+        };
+        Ok(PositionPlan {
+            scan: pos.scan,
+            capture_id: pos.capture_id,
+            opts,
+            bay,
+        })
+    }
+
+    async fn locate_inner(
+        &self,
+        job_request: &serde_json::Value,
+        index: usize,
+    ) -> Result<serde_json::Value, PositionError> {
+        let plan = self.plan(job_request, index).await?;
+        let (scan, capture_id) = match (plan.scan, &plan.capture_id) {
+            (Some(s), _) => {
+                let fallback = plan.bay.as_ref().map(|b| &b.settings.sensor);
+                let scan = s
+                    .into_scan(fallback, &format!("/positions/{index}/scan"))
+                    .map_err(|p| PositionError::Invalid(problem_value(&p)))?;
+                (scan, None)
+            }
             (None, Some(id)) => match self.storage.get_capture(id).await {
                 Ok(Some(c)) => {
                     let s = c.scan.decode().map_err(|e| {
@@ -282,11 +379,13 @@ impl ApiLocator {
                 return Err(PositionError::Invalid(problem_value(&p)));
             }
         };
-        let opts = req.options();
+        let (opts, bay) = (plan.opts, plan.bay);
         let limits = self.limits;
-        let out = tokio::task::spawn_blocking(move || super::locate(&scan, &opts, limits))
-            .await
-            .map_err(|e| PositionError::Transient(format!("the locate task failed: {e}")))?;
+        let out = tokio::task::spawn_blocking(move || {
+            super::bays::locate_through(&scan, &opts, limits, bay.as_ref())
+        })
+        .await
+        .map_err(|e| PositionError::Transient(format!("the locate task failed: {e}")))?;
         match out {
             Ok(mut r) => {
                 r.diagnostics.capture_id = capture_id;
@@ -302,6 +401,45 @@ impl ApiLocator {
             }
             Err(p) => Err(PositionError::Invalid(problem_value(&p))),
         }
+    }
+}
+
+impl ApiLocator {
+    /// A calibration job's result: the job's positions, and the correction
+    /// estimated from them, applied to the bay when asked and still valid.
+    async fn finish_calibration(
+        &self,
+        job_id: &str,
+        request: &serde_json::Value,
+        outcomes: &[Result<serde_json::Value, PositionError>],
+    ) -> Result<serde_json::Value, String> {
+        let job: CalibrationJob = serde_json::from_value(request.clone())
+            .map_err(|e| format!("the calibration request cannot be read: {e}"))?;
+        let mut outcome = super::bays::calibrate(&job, outcomes);
+        if job.apply {
+            if let Some(doc) = outcome.applied(job_id, job.sensor_revision) {
+                let doc = serde_json::to_value(doc).map_err(|e| e.to_string())?;
+                match self
+                    .storage
+                    .set_bay_calibration(&job.bay, job.sensor_revision, &doc)
+                    .await
+                {
+                    Ok(Some(_)) => outcome.applied = true,
+                    Ok(None) => {
+                        outcome.not_applied_because = Some(
+                            "the bay was deleted, or its sensor pose replaced, while the calibration ran"
+                                .into(),
+                        )
+                    }
+                    Err(e) => return Err(format!("the calibration could not be applied: {e}")),
+                }
+            }
+        }
+        let mut result = crate::jobs::build_result(request, outcomes);
+        result["fused"] = serde_json::Value::Null;
+        result["metrics"] = serde_json::Value::Null;
+        result["calibration"] = serde_json::to_value(&outcome).map_err(|e| e.to_string())?;
+        Ok(result)
     }
 }
 
@@ -323,6 +461,9 @@ pub fn storage_problem(e: &StorageError) -> Problem {
             "not a cursor this service gave out",
         ),
         StorageError::InvalidArgument(m) => Problem::new(Kind::ValidationFailed, m.clone()),
+        StorageError::PlcNumberTaken { .. } => {
+            Problem::at(Kind::PlcNumberTaken, "/plc_number", e.to_string())
+        }
         _ => Problem::new(Kind::StorageUnavailable, e.to_string()).retry_after(5),
     }
 }

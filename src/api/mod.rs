@@ -6,8 +6,10 @@
 // and boxing it would buy nothing on the success path.
 #![allow(clippy::result_large_err)]
 
+pub mod bays;
 pub mod dto;
 pub mod jobs;
+pub mod plc;
 pub mod strict;
 pub mod wording;
 
@@ -268,11 +270,12 @@ pub fn locate(
     opts: &LocateOptions,
     limits: ScanLimits,
 ) -> Result<LocateResponse, Problem> {
-    let cfg = engine_config(opts, limits);
-    let t = Instant::now();
-    let loc = engine::locate(scan, &cfg).map_err(|e| problem_of(&e))?;
-    let engine_us = t.elapsed().as_micros() as u64;
-    Ok(response(scan, loc, engine_us))
+    bays::locate_through(scan, opts, limits, None)
+}
+
+/// A 3×3 matrix as rows.
+pub fn rows3(m: &nalgebra::Matrix3<f64>) -> [[f64; 3]; 3] {
+    [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
 }
 
 pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> LocateResponse {
@@ -285,11 +288,7 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
         uncertainty_mm: l.uncertainty_mm,
         confidence: l.confidence,
         tolerance_mm: l.tolerance_mm,
-        covariance_mm2: [
-            [cov[(0, 0)], cov[(0, 1)], cov[(0, 2)]],
-            [cov[(1, 0)], cov[(1, 1)], cov[(1, 2)]],
-            [cov[(2, 0)], cov[(2, 1)], cov[(2, 2)]],
-        ],
+        covariance_mm2: rows3(&cov),
         edge_points: l
             .edge_points
             .iter()
@@ -310,6 +309,7 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
             Method::Paper => MethodDto::Paper,
         },
         result_id: None,
+        bay: None,
         diagnostics: DiagnosticsDto {
             engine_us,
             decode_us: None,
@@ -320,7 +320,8 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
             fit: l
                 .fit
                 .zip(l.uncertainty.as_ref())
-                .map(|(f, u)| FitDiagnosticsDto {
+                .zip(l.sensor_frame.as_ref())
+                .map(|((f, u), sf)| FitDiagnosticsDto {
                     layers: f.layers,
                     rotations: f.rotations,
                     samples: f.samples,
@@ -340,6 +341,14 @@ pub fn response(scan: &engine::Scan, l: engine::Location, engine_us: u64) -> Loc
                     unconstrained_radius_mm: f.unconstrained_radius_mm,
                     dominant_uncertainty: u.dominant().into(),
                     uncertainty_sources_mm: u.into(),
+                    sensor_frame: SensorFrameDto {
+                        q_mm: sf.q_mm,
+                        z_c_mm: sf.z_c_mm,
+                        covariance_mm2: rows3(&sf.covariance),
+                        sensor_x_mm: scan.sensor.x_mm,
+                        sensor_y_mm: scan.sensor.y_mm,
+                        yaw_measured: f.reference_beta_deg.is_some(),
+                    },
                 }),
             paper: l.paper.map(|p| {
                 let sec = |s: engine::TargetSection| TargetSectionDto {
@@ -386,7 +395,7 @@ pub fn locate_inline_as(
     let Some(scan_dto) = req.scan.take() else {
         return Ok((req, None));
     };
-    let scan: engine::Scan = scan_dto.into();
+    let scan = scan_dto.into_scan(None, "/scan")?;
     let mut resp = locate(&scan, &req.options(), limits)?;
     resp.diagnostics.decode_us = Some(decode_us);
     Ok((req, Some(resp)))

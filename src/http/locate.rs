@@ -263,26 +263,52 @@ async fn run(
         let t = std::time::Instant::now();
         let mut req: LocateRequest = api::decode(format, &bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
-        let scan: Option<crate::engine::Scan> = req.scan.take().map(Into::into);
-        let out =
-            api::check_source_parts(scan.is_some(), req.capture_id.is_some()).and_then(|_| {
-                match &scan {
-                    Some(scan) => api::locate(scan, &req.options(), limits).map(|mut r| {
-                        r.diagnostics.decode_us = Some(decode_us);
-                        Some(r)
-                    }),
-                    None => Ok(None),
-                }
-            });
+        api::check_source_parts(req.scan.is_some(), req.capture_id.is_some())?;
+        if req.bay.is_some() || req.scan.is_none() {
+            // a bay or a stored capture must be read first
+            return Ok::<_, Problem>(Stage::Deferred { req, permit });
+        }
+        let scan = req
+            .scan
+            .take()
+            .map(|s| s.into_scan(None, "/scan"))
+            .transpose()?;
+        let out = match &scan {
+            Some(scan) => api::locate(scan, &req.options(), limits).map(|mut r| {
+                r.diagnostics.decode_us = Some(decode_us);
+                r
+            }),
+            None => unreachable_source(),
+        };
         // the inline scan for the record, encoded here under the slot
         let kept = scan
-            .filter(|_| keep_scan && req.capture_id.is_none())
+            .filter(|_| keep_scan)
             .map(|s| crate::storage::EncodedScan::encode(&s));
-        Ok::<_, Problem>((req, out, kept, permit))
+        Ok(Stage::Done {
+            req,
+            out,
+            kept,
+            permit,
+        })
     })
     .await;
-    let (req, out, kept, permit) = match joined {
-        Ok(Ok(x)) => x,
+    let (mut req, permit) = match joined {
+        Ok(Ok(Stage::Done {
+            req,
+            out,
+            kept,
+            permit,
+        })) => {
+            return (
+                out,
+                Some(Record {
+                    request: req,
+                    scan: kept,
+                    permit: Some(permit),
+                }),
+            )
+        }
+        Ok(Ok(Stage::Deferred { req, permit })) => (req, permit),
         Ok(Err(p)) => return (Err(p), None),
         Err(e) => {
             return (
@@ -294,33 +320,41 @@ async fn run(
             )
         }
     };
-    // located (or refused) inline; Ok(None) is a stored capture's locate
-    if let Some(out) = out.transpose() {
-        return (
-            out,
-            Some(Record {
-                request: req,
-                scan: kept,
-                permit: Some(permit),
-            }),
-        );
-    }
-    // A stored capture: no slot is held while it is read.
+    // No slot is held while the bay or the capture is read.
     drop(permit);
-    let id = req.capture_id.clone().unwrap_or_default();
-    let capture = match state.storage.get_capture(&id).await {
-        Ok(Some(c)) => c,
-        Ok(None) => {
-            return (
-                Err(Problem::at(
-                    Kind::NotFound,
-                    "/capture_id",
-                    format!("no capture {id:?}"),
-                )),
-                None,
-            )
+    let bay = match &req.bay {
+        Some(id) => match super::store::fetch_bay(&state, id, None).await {
+            Ok(b) => Some(b),
+            Err(ProblemResponse(p)) => return (Err(p), None),
+        },
+        None => None,
+    };
+    let inline = req.scan.take();
+    let scan = match inline {
+        Some(dto) => match dto.into_scan(bay.as_ref().map(|b| &b.settings.sensor), "/scan") {
+            Ok(s) => s,
+            Err(p) => return (Err(p), None),
+        },
+        None => {
+            let id = req.capture_id.clone().unwrap_or_default();
+            match state.storage.get_capture(&id).await {
+                Ok(Some(c)) => match super::store::decode_scan(c.scan).await {
+                    Ok(s) => s,
+                    Err(ProblemResponse(p)) => return (Err(p), None),
+                },
+                Ok(None) => {
+                    return (
+                        Err(Problem::at(
+                            Kind::NotFound,
+                            "/capture_id",
+                            format!("no capture {id:?}"),
+                        )),
+                        None,
+                    )
+                }
+                Err(e) => return (Err(crate::api::jobs::storage_problem(&e)), None),
+            }
         }
-        Err(e) => return (Err(crate::api::jobs::storage_problem(&e)), None),
     };
     let Ok(permit) = state.locate_permits.clone().try_acquire_owned() else {
         return (
@@ -328,37 +362,64 @@ async fn run(
             None,
         );
     };
-    let opts = req.options();
+    let opts = match &bay {
+        Some(b) => b.options_over(&req.options()),
+        None => req.options(),
+    };
+    let inline = req.capture_id.is_none();
     let joined = tokio::task::spawn_blocking(move || {
         let permit = permit;
-        let out = capture
-            .scan
-            .decode()
-            .map_err(|e| Problem::new(Kind::Internal, e.to_string()))
-            .and_then(|scan| api::locate(&scan, &opts, limits));
-        (out, permit)
+        let out = api::bays::locate_through(&scan, &opts, limits, bay.as_ref());
+        let kept = (keep_scan && inline).then(|| crate::storage::EncodedScan::encode(&scan));
+        (out, kept, permit)
     })
     .await;
-    let (out, permit) = match joined {
-        Ok((out, permit)) => (out, Some(permit)),
+    let (out, kept, permit) = match joined {
+        Ok((out, kept, permit)) => (out, kept, Some(permit)),
         Err(e) => (
             Err(Problem::new(
                 Kind::Internal,
                 format!("the locate task failed: {e}"),
             )),
             None,
+            None,
         ),
     };
+    let capture_id = req.capture_id.clone();
     let out = out.map(|mut r| {
-        r.diagnostics.capture_id = Some(id);
+        r.diagnostics.capture_id = capture_id;
         r
     });
     (
         out,
         Some(Record {
             request: req,
-            scan: None,
+            scan: kept,
             permit,
         }),
     )
+}
+
+/// The first stage of a locate, on the blocking pool: decoded and, for an
+/// inline scan without a bay, located.
+enum Stage {
+    Done {
+        req: LocateRequest,
+        out: Result<LocateResponse, Problem>,
+        kept: Option<crate::storage::EncodedScan>,
+        permit: tokio::sync::OwnedSemaphorePermit,
+    },
+    Deferred {
+        req: LocateRequest,
+        permit: tokio::sync::OwnedSemaphorePermit,
+    },
+}
+
+/// `check_source_parts` has made sure there is a scan here.
+fn unreachable_source() -> Result<LocateResponse, Problem> {
+    Err(Problem::at(
+        Kind::ValidationFailed,
+        "/scan",
+        "give a scan or a capture_id",
+    ))
 }

@@ -1,6 +1,7 @@
 //! The HTTP adapter (axum): routing, body limits, problem responses,
 //! request ids, compression, timeouts. Thin: the work is in `api` and `engine`.
 
+mod bays;
 mod extract;
 mod locate;
 pub mod openapi;
@@ -64,6 +65,12 @@ pub struct Application {
     runner: JobRunner,
     stop_jobs: CancellationToken,
     storage: Arc<dyn Storage>,
+    /// The Modbus face, when configured: its listener and what it serves.
+    modbus: Option<(
+        TcpListener,
+        crate::modbus::PlcFace,
+        crate::modbus::ModbusConfig,
+    )>,
 }
 
 /// Why the service could not start.
@@ -152,6 +159,33 @@ impl Application {
             store_inline_scans: config.results_store_inline_scans,
         });
         let runner = JobRunner::spawn(storage.clone(), locator, runner_cfg, stop_jobs.clone())?;
+        let modbus = match config.modbus.addr {
+            None => None,
+            Some(addr) => {
+                let std_listener = std::net::TcpListener::bind(addr)?;
+                std_listener.set_nonblocking(true)?;
+                let listener = TcpListener::from_std(std_listener)?;
+                let m = &config.modbus;
+                let backend = Arc::new(crate::api::plc::BayPlc {
+                    storage: storage.clone(),
+                    limits: config.limits.scan_limits(),
+                });
+                let face = crate::modbus::PlcFace::new(
+                    backend,
+                    crate::modbus::FaceConfig {
+                        locate_timeout: m.locate_timeout,
+                        ..Default::default()
+                    },
+                );
+                let cfg = crate::modbus::ModbusConfig {
+                    allow_hosts: m.allow_hosts.clone(),
+                    max_connections: m.max_connections,
+                    idle_timeout: m.idle_timeout,
+                    ..Default::default()
+                };
+                Some((listener, face, cfg))
+            }
+        };
         spawn_pruner(storage.clone(), config.retention.clone(), stop_jobs.clone());
         let state = AppState {
             locate_permits: Arc::new(Semaphore::new(config.limits.max_concurrent_locates.max(1))),
@@ -167,7 +201,15 @@ impl Application {
             runner,
             stop_jobs,
             storage,
+            modbus,
         })
+    }
+
+    /// Where the Modbus face listens, when it is on.
+    pub fn modbus_addr(&self) -> Option<std::net::SocketAddr> {
+        self.modbus
+            .as_ref()
+            .and_then(|(l, _, _)| l.local_addr().ok())
     }
 
     pub fn local_addr(&self) -> std::net::SocketAddr {
@@ -184,6 +226,13 @@ impl Application {
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
         let stop = self.stop_jobs.clone();
+        let modbus = self.modbus.map(|(listener, face, cfg)| {
+            let stop = self.stop_jobs.clone();
+            tracing::info!(addr = ?listener.local_addr().ok(), "modbus face listening");
+            tokio::spawn(crate::modbus::serve(listener, face, cfg, async move {
+                stop.cancelled().await
+            }))
+        });
         let served = axum::serve(self.listener, self.router)
             .with_graceful_shutdown(async move {
                 shutdown.await;
@@ -191,6 +240,9 @@ impl Application {
             })
             .await;
         self.stop_jobs.cancel();
+        if let Some(m) = modbus {
+            let _ = m.await;
+        }
         self.runner.join().await;
         self.storage.close().await;
         served
@@ -445,6 +497,29 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}", get(store::get_job))
         .route("/v1/jobs/{id}/cancel", post(store::cancel_job))
         .route("/v1/jobs/{id}/plot.svg", get(results::job_plot))
+        .route("/v1/bays", get(bays::list_bays))
+        .route(
+            "/v1/bays/{bay_id}",
+            get(bays::get_bay)
+                .put(bays::put_bay)
+                .delete(bays::delete_bay),
+        )
+        .route(
+            "/v1/bays/{bay_id}/calibrations",
+            post(bays::create_calibration).get(bays::list_calibrations),
+        )
+        .route(
+            "/v1/bays/{bay_id}/calibrations/{calibration_id}",
+            get(bays::get_calibration),
+        )
+        .route(
+            "/v1/bays/{bay_id}/calibrations/{calibration_id}/apply",
+            post(bays::apply_calibration),
+        )
+        .route(
+            "/v1/bays/{bay_id}/calibrations/{calibration_id}/plot.svg",
+            get(bays::calibration_plot),
+        )
         .route("/v1/results", get(results::list_results))
         .route("/v1/results/{id}", get(results::get_result))
         .route("/v1/results/{id}/plot.svg", get(results::result_plot))

@@ -12,18 +12,21 @@ use utoipa::OpenApi;
 #[derive(OpenApi)]
 #[openapi(
     info(title = "portloc", description = "Locates a tanker's filling port from layered RPLIDAR scans. Millimetres and degrees everywhere; errors are RFC 9457 problem+json with a stable type /problems/<slug>."),
-    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::results::job_plot, super::results::list_results, super::results::get_result, super::results::result_plot, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
+    paths(super::locate::locate, super::store::create_capture, super::store::get_capture, super::store::list_captures, super::store::delete_capture, super::store::append_layers, super::store::create_job, super::store::get_job, super::store::list_jobs, super::store::cancel_job, super::results::job_plot, super::results::list_results, super::results::get_result, super::results::result_plot, super::bays::put_bay, super::bays::list_bays, super::bays::get_bay, super::bays::delete_bay, super::bays::create_calibration, super::bays::list_calibrations, super::bays::get_calibration, super::bays::apply_calibration, super::bays::calibration_plot, super::healthz, super::readyz, super::info, super::problem_doc, super::openapi_json, super::metrics_handler),
     components(schemas(
         LocateRequest, LocateResponse, ScanDto, SensorDto, LayerDto, PortDto, ReferenceDto, MethodDto, AngleDirectionDto,
         Point3, EdgePointDto, PaperOptionsDto, ScreeningDto, YawLayerDto, DiagnosticsDto, FitDiagnosticsDto, PaperDiagnosticsDto, TargetSectionDto,
         Problem, FieldError, super::Info, super::InfoLimits, super::InfoConsole, crate::api::jobs::JobRequest, crate::api::jobs::JobPosition, super::store::CaptureCreated, super::store::CaptureOut, super::store::CaptureList, JobAccepted,
         JobStatusDto, PositionStatusDto, JobErrorDto, JobPositionOut, FusedDto, PositionErrorDto, JobMetricsDto, CallbackStatusDto, CallbackDto, JobOut, JobList,
         ResultSourceDto, ResultOutcomeDto, ResultMetaDto, ResultList, ResultResponseDto, ResultPositionDto, ResultRequestDto, ResultOut,
-        ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto, Readiness, ProblemTypeDoc, RosbridgeOpDto, LaserScanDto, RosbridgeMessageDto
+        ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto, Readiness, ProblemTypeDoc, RosbridgeOpDto, LaserScanDto, RosbridgeMessageDto,
+        SensorFrameDto, BayRefDto, CalibrationStateDto, crate::api::bays::BayIn, crate::api::bays::BayOut, crate::api::bays::BayList, crate::api::bays::BayCalibrationOut,
+        crate::api::bays::CorrectionDto, crate::api::bays::CalibrationIn, crate::api::bays::CalibrationPositionIn, crate::api::bays::CalibrationOut, crate::api::bays::CalibrationList,
+        crate::api::bays::CalibrationAccepted, crate::api::bays::CalibrationStatusDto, crate::api::bays::CalibrationPositionOut, crate::api::bays::ResidualsDto, crate::api::bays::ResidualDto
     )),
     servers((url = "http://127.0.0.1:8080", description = "The default address of `portloc serve` (--addr, PORTLOC_ADDR)")),
     modifiers(&SecurityAddon, &CommonResponses, &BareLaserScan, &CsvPoseParams),
-    tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "results", description = "Every locate, kept, plotted"), (name = "ops", description = "Health, readiness, info, docs"))
+    tags((name = "locate", description = "Find the port"), (name = "captures", description = "Stored scans"), (name = "jobs", description = "Multi-position runs"), (name = "results", description = "Every locate, kept, plotted"), (name = "bays", description = "Loading bays: a rig's nominal pose, settings and calibration"), (name = "ops", description = "Health, readiness, info, docs"))
 )]
 pub struct ApiDoc;
 

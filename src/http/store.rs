@@ -47,6 +47,30 @@ pub struct CaptureCreated {
     pub samples: u64,
     pub sha256: String,
     pub size_bytes: u64,
+    /// The bay it was scanned at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bay_id: Option<String>,
+}
+
+/// The bay a request names (a path or query parameter `name`, or a body
+/// field at `/bay`), read now: 400 for a malformed id, 404 for none.
+pub(crate) async fn fetch_bay(
+    st: &AppState,
+    id: &str,
+    param: Option<&str>,
+) -> Result<api::bays::ResolvedBay, ProblemResponse> {
+    match param {
+        Some(name) => api::bays::check_bay_param(name, id)?,
+        None => api::bays::check_bay_field("/bay", id)?,
+    }
+    let Some(rec) = st.storage.get_bay(id).await.map_err(sp)? else {
+        let p = match param {
+            Some(name) => Problem::param(Kind::NotFound, name, format!("no bay {id:?}")),
+            None => Problem::at(Kind::NotFound, "/bay", format!("no bay {id:?}")),
+        };
+        return Err(ProblemResponse(p));
+    };
+    Ok(api::bays::ResolvedBay::from_record(&rec)?)
 }
 
 fn rfc3339(t: time::OffsetDateTime) -> String {
@@ -63,6 +87,7 @@ impl From<crate::storage::CaptureMeta> for CaptureCreated {
             samples: m.samples,
             sha256: m.sha256,
             size_bytes: m.size_bytes,
+            bay_id: m.bay_id,
         }
     }
 }
@@ -72,6 +97,9 @@ impl From<crate::storage::CaptureMeta> for CaptureCreated {
 #[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct CsvPose {
+    /// The bay it is scanned at: its sensor is the default pose, and the
+    /// bay's newest capture is what its PLC locates.
+    pub bay: Option<String>,
     pub x_mm: Option<f64>,
     pub y_mm: Option<f64>,
     pub yaw_deg: Option<f64>,
@@ -108,9 +136,23 @@ pub async fn create_capture(
     if !is_csv {
         require_json(&headers)?;
     }
+    let bay = match &pose.bay {
+        Some(id) => Some(fetch_bay(&st, id, Some("bay")).await?),
+        None => None,
+    };
+    let bay_sensor = bay.as_ref().map(|b| &b.settings.sensor);
     let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
     let limits = st.config.limits.scan_limits();
     let scan: engine::Scan = if is_csv {
+        let pose = CsvPose {
+            x_mm: pose.x_mm.or(bay_sensor.map(|s| s.x_mm)),
+            y_mm: pose.y_mm.or(bay_sensor.map(|s| s.y_mm)),
+            yaw_deg: pose.yaw_deg.or(bay_sensor.map(|s| s.yaw_deg)),
+            angle_direction: pose
+                .angle_direction
+                .or(bay_sensor.map(|s| s.angle_direction)),
+            bay: None,
+        };
         let (Some(x), Some(y), Some(yaw)) = (pose.x_mm, pose.y_mm, pose.yaw_deg) else {
             let missing = [
                 ("x_mm", pose.x_mm),
@@ -123,7 +165,7 @@ pub async fn create_capture(
             return Err(ProblemResponse(Problem::param(
                 Kind::ValidationFailed,
                 missing,
-                "a CSV capture needs x_mm, y_mm and yaw_deg in the query",
+                "a CSV capture needs x_mm, y_mm and yaw_deg in the query (or a bay)",
             )));
         };
         let dir = pose.angle_direction.unwrap_or_default();
@@ -136,12 +178,15 @@ pub async fn create_capture(
             p.column = e.column.clone();
             ProblemResponse(p)
         })?;
-        engine::Scan {
-            sensor: engine::SensorPose::new(x, y, yaw, dir.into()),
-            rotations,
-        }
+        // the bay's sigmas go with its pose when the query gives none of it
+        let mut sensor = match bay_sensor {
+            Some(b) => engine::SensorPose::from(b),
+            None => engine::SensorPose::new(x, y, yaw, dir.into()),
+        };
+        (sensor.x_mm, sensor.y_mm, sensor.yaw_deg, sensor.direction) = (x, y, yaw, dir.into());
+        engine::Scan { sensor, rotations }
     } else {
-        api::decode_json::<ScanDto>(&bytes)?.into()
+        api::decode_json::<ScanDto>(&bytes)?.into_scan(bay_sensor, "")?
     };
     scan.validate(&limits)
         .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
@@ -149,6 +194,7 @@ pub async fn create_capture(
         .storage
         .put_capture(NewCapture {
             scan: encode_scan(scan).await?,
+            bay_id: bay.map(|b| b.id),
         })
         .await
         .map_err(sp)?;
@@ -193,12 +239,14 @@ pub async fn get_capture(State(st): State<AppState>, ProblemPath(id): ProblemPat
 #[derive(Debug, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
-pub struct ListQuery {
+pub struct CaptureListQuery {
     /// 1..=1000, default 50.
     #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<u32>,
     /// From `next_cursor` of the previous page.
     pub cursor: Option<String>,
+    /// Only this bay's captures (pass the same bay with the cursor).
+    pub bay: Option<String>,
 }
 
 #[derive(Debug, Deserialize, IntoParams)]
@@ -236,18 +284,21 @@ fn limit_of(limit: Option<u32>) -> Result<u32, ProblemResponse> {
 }
 
 /// Captures, newest first.
-#[utoipa::path(get, path = "/v1/captures", tag = "captures", params(ListQuery),
+#[utoipa::path(get, path = "/v1/captures", tag = "captures", params(CaptureListQuery),
     responses((status = 200, description = "A page", body = CaptureList),
               (status = 422, description = "Bad limit or cursor", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "Storage unavailable", body = Problem, content_type = "application/problem+json")))]
 pub async fn list_captures(
     State(st): State<AppState>,
-    ProblemQuery(q): ProblemQuery<ListQuery>,
+    ProblemQuery(q): ProblemQuery<CaptureListQuery>,
 ) -> Res {
     let limit = limit_of(q.limit)?;
+    if let Some(b) = &q.bay {
+        api::bays::check_bay_param("bay", b)?;
+    }
     let page = st
         .storage
-        .list_captures(q.cursor.as_deref(), limit)
+        .list_captures(q.cursor.as_deref(), limit, q.bay.as_deref())
         .await
         .map_err(sp)?;
     Ok(Json(CaptureList {
@@ -299,10 +350,15 @@ pub async fn create_job(State(st): State<AppState>, headers: HeaderMap, body: Bo
     require_json(&headers)?;
     let bytes = read_body(&headers, body, st.config.limits.max_body_bytes).await?;
     let req: JobRequest = api::decode_json(&bytes)?;
+    let bay = match &req.bay {
+        Some(id) => Some(fetch_bay(&st, id, None).await?),
+        None => None,
+    };
     validate_job(
         &req,
         st.config.limits.scan_limits(),
         &st.config.callback_allow_hosts,
+        bay.as_ref(),
     )?;
     for (i, p) in req.positions.iter().enumerate() {
         if let Some(id) = &p.capture_id {
@@ -541,6 +597,7 @@ pub async fn append_layers(
             .map_err(|e| ProblemResponse(api::problem_of(&engine::LocateError::InvalidScan(e))))?;
         let new = NewCapture {
             scan: encode_scan(scan).await?,
+            bay_id: None,
         };
         if let Some(meta) = st
             .storage

@@ -52,6 +52,18 @@ pub trait PositionLocator: Send + Sync + 'static {
         job_request: &serde_json::Value,
         index: usize,
     ) -> PositionRun;
+
+    /// The result of a job whose positions all ran, `outcomes` in order:
+    /// by default [`build_result`] (positions, fusion, metrics). `Err` is
+    /// transient: the job is retried.
+    async fn finish(
+        &self,
+        _job_id: &str,
+        job_request: &serde_json::Value,
+        outcomes: &[Result<serde_json::Value, PositionError>],
+    ) -> Result<serde_json::Value, String> {
+        Ok(build_result(job_request, outcomes))
+    }
 }
 
 /// How locating one position ended, and its audit record.

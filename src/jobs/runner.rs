@@ -503,9 +503,15 @@ impl Inner {
                 }
             }
         }
-        Outcome::Finished {
-            status: JobStatus::Succeeded,
-            result: build_result(&request, &outcomes),
+        match self.locator.finish(&job.id, &request, &outcomes).await {
+            Ok(result) => Outcome::Finished {
+                status: JobStatus::Succeeded,
+                result,
+            },
+            Err(message) => Outcome::Retry {
+                error: problem("transient", "the job's result could not be made", message),
+                partial: build_result(&request, &outcomes),
+            },
         }
     }
 

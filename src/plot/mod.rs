@@ -14,10 +14,12 @@
 //! `uncertainty`, `target-section`, `wall-trace`, `sensor`, `fused`,
 //! `truth`. Each panel group carries `data-px-per-mm`, its scale.
 
+mod calibration;
 mod job;
 mod result;
 mod svg;
 
+pub use calibration::calibration_svg;
 pub use job::job_svg;
 pub use result::result_svg;
 
@@ -113,6 +115,7 @@ mod tests {
             yaw_correction_deg: 0.0,
             method: MethodDto::Fit,
             result_id: None,
+            bay: None,
             diagnostics: DiagnosticsDto {
                 engine_us: 1,
                 decode_us: None,

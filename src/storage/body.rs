@@ -41,7 +41,42 @@ macro_rules! storage_body {
 
             fn capture_row(row: &$Row) -> Result<CaptureRow, sqlx::Error> {
                 use $crate::storage::sql::decode_row;
-                Ok(decode_row!(row, CaptureRow: id created_at_us layers samples sha256 size_bytes))
+                Ok(decode_row!(row, CaptureRow: id created_at_us layers samples sha256 size_bytes bay_id))
+            }
+
+            fn bay_row(row: &$Row) -> Result<BayRecord> {
+                use $crate::storage::sql::decode_row;
+                let row: BayRow = decode_row!(row, BayRow: id revision created_at_us updated_at_us
+                    plc_number settings sensor_revision calibration);
+                row.into_record()
+            }
+
+            fn capture_with_body(row: &$Row) -> Result<Capture> {
+                let meta = Self::capture_row(row)?.into_meta()?;
+                let body: Vec<u8> = row.try_get("body")?;
+                verified_capture(meta, body)
+            }
+
+            /// A `PlcNumberTaken` for a unique violation on `plc_number`
+            /// (a concurrent `put_bay` that won the race).
+            async fn plc_conflict(&self, e: sqlx::Error, bay: &NewBay) -> StorageError {
+                let unique = e.as_database_error().is_some_and(|d| d.is_unique_violation());
+                match (unique, bay.plc_number) {
+                    (true, Some(n)) => {
+                        let owner: Option<String> = sqlx::query_scalar(sql::PLC_NUMBER_OWNER)
+                            .bind(i64::from(n))
+                            .bind(&bay.id)
+                            .fetch_optional(self.reader())
+                            .await
+                            .ok()
+                            .flatten();
+                        StorageError::PlcNumberTaken {
+                            plc_number: n,
+                            bay_id: owner.unwrap_or_default(),
+                        }
+                    }
+                    _ => e.into(),
+                }
             }
 
             fn job_row(row: &$Row) -> Result<JobRow, sqlx::Error> {
@@ -181,6 +216,14 @@ macro_rules! storage_body {
                     .bind(callback_status.as_str())
                     .fetch_one(&mut *tx)
                     .await?;
+                if let Some(bay) = calibration_bay(&job.request) {
+                    sqlx::query(sql::INSERT_BAY_CALIBRATION)
+                        .bind(&id)
+                        .bind(bay)
+                        .bind(now)
+                        .execute(&mut *tx)
+                        .await?;
+                }
                 for capture_id in referenced_capture_ids(&job.request) {
                     sqlx::query(sql::INSERT_JOB_CAPTURE)
                         .bind(&id)
@@ -252,6 +295,7 @@ macro_rules! storage_body {
                     samples,
                     sha256: sha256_hex(&body),
                     size_bytes: body.len() as u64,
+                    bay_id: capture.bay_id,
                 };
                 sqlx::query(sql::INSERT_CAPTURE)
                     .bind(&meta.id)
@@ -261,6 +305,7 @@ macro_rules! storage_body {
                     .bind(&meta.sha256)
                     .bind(to_i64("size", meta.size_bytes)?)
                     .bind(body)
+                    .bind(meta.bay_id.as_deref())
                     .execute(self.writer())
                     .await?;
                 Ok(meta)
@@ -300,9 +345,15 @@ macro_rules! storage_body {
                 else {
                     return Ok(None);
                 };
-                let meta = Self::capture_row(&row)?.into_meta()?;
-                let body: Vec<u8> = row.try_get("body")?;
-                verified_capture(meta, body).map(Some)
+                Self::capture_with_body(&row).map(Some)
+            }
+
+            async fn newest_bay_capture(&self, bay_id: &str) -> Result<Option<Capture>> {
+                let row = sqlx::query(sql::NEWEST_BAY_CAPTURE)
+                    .bind(bay_id)
+                    .fetch_optional(self.reader())
+                    .await?;
+                row.map(|r| Self::capture_with_body(&r)).transpose()
             }
 
             async fn get_capture_meta(&self, id: &str) -> Result<Option<CaptureMeta>> {
@@ -317,6 +368,7 @@ macro_rules! storage_body {
                 &self,
                 cursor: Option<&str>,
                 limit: u32,
+                bay: Option<&str>,
             ) -> Result<Page<CaptureMeta>> {
                 let limit = check_limit(limit)?;
                 let cursor = cursor.map(|c| Cursor::decode(c, "cap_")).transpose()?;
@@ -324,6 +376,7 @@ macro_rules! storage_body {
                     .bind(cursor.as_ref().map(|c| c.created_us))
                     .bind(cursor.as_ref().map(|c| c.id.as_str()))
                     .bind(limit + 1)
+                    .bind(bay)
                     .fetch_all(self.reader())
                     .await?;
                 let items = rows
@@ -655,6 +708,146 @@ macro_rules! storage_body {
                 Ok(done.rows_affected() == 1)
             }
 
+            async fn put_bay(&self, bay: NewBay) -> Result<BayPut> {
+                let now = self.now_us();
+                let settings = bay.settings.to_string();
+                let plc = bay.plc_number.map(i64::from);
+                let mut tx = self.begin_write().await?;
+                if let Some(n) = bay.plc_number {
+                    let owner: Option<String> = sqlx::query_scalar(sql::PLC_NUMBER_OWNER)
+                        .bind(i64::from(n))
+                        .bind(&bay.id)
+                        .fetch_optional(&mut *tx)
+                        .await?;
+                    if let Some(bay_id) = owner {
+                        return Err(StorageError::PlcNumberTaken { plc_number: n, bay_id });
+                    }
+                }
+                let old = sqlx::query(sql::GET_BAY)
+                    .bind(&bay.id)
+                    .fetch_optional(&mut *tx)
+                    .await?
+                    .map(|r| Self::bay_row(&r))
+                    .transpose()?;
+                let written = match &old {
+                    None => sqlx::query(sql::INSERT_BAY)
+                        .bind(&bay.id)
+                        .bind(now)
+                        .bind(plc)
+                        .bind(&settings)
+                        .fetch_one(&mut *tx)
+                        .await,
+                    Some(old) => {
+                        let sensor_changed = old.settings.get("sensor") != bay.settings.get("sensor");
+                        sqlx::query(sql::REPLACE_BAY)
+                            .bind(&bay.id)
+                            .bind(now)
+                            .bind(plc)
+                            .bind(&settings)
+                            .bind(sensor_changed)
+                            .bind($crate::storage::body::to_i64("revision", old.revision)?)
+                            .fetch_one(&mut *tx)
+                            .await
+                    }
+                };
+                let row = match written {
+                    Ok(row) => row,
+                    Err(e) => {
+                        drop(tx);
+                        return Err(self.plc_conflict(e, &bay).await);
+                    }
+                };
+                let record = Self::bay_row(&row)?;
+                if let Err(e) = tx.commit().await {
+                    return Err(self.plc_conflict(e, &bay).await);
+                }
+                Ok(if old.is_some() {
+                    BayPut::Replaced(record)
+                } else {
+                    BayPut::Created(record)
+                })
+            }
+
+            async fn get_bay(&self, id: &str) -> Result<Option<BayRecord>> {
+                let row = sqlx::query(sql::GET_BAY)
+                    .bind(id)
+                    .fetch_optional(self.reader())
+                    .await?;
+                row.map(|r| Self::bay_row(&r)).transpose()
+            }
+
+            async fn get_bay_by_plc(&self, plc_number: u16) -> Result<Option<BayRecord>> {
+                let row = sqlx::query(sql::GET_BAY_BY_PLC)
+                    .bind(i64::from(plc_number))
+                    .fetch_optional(self.reader())
+                    .await?;
+                row.map(|r| Self::bay_row(&r)).transpose()
+            }
+
+            async fn list_bays(&self) -> Result<Vec<BayRecord>> {
+                let rows = sqlx::query(sql::LIST_BAYS)
+                    .bind(i64::from(MAX_BAYS))
+                    .fetch_all(self.reader())
+                    .await?;
+                rows.iter().map(Self::bay_row).collect()
+            }
+
+            async fn delete_bay(&self, id: &str) -> Result<bool> {
+                let mut tx = self.begin_write().await?;
+                let done = sqlx::query(sql::DELETE_BAY).bind(id).execute(&mut *tx).await?;
+                sqlx::query(sql::DELETE_BAY_CALIBRATIONS)
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(done.rows_affected() == 1)
+            }
+
+            async fn set_bay_calibration(
+                &self,
+                bay_id: &str,
+                sensor_revision: u64,
+                calibration: &serde_json::Value,
+            ) -> Result<Option<BayRecord>> {
+                let row = sqlx::query(sql::SET_BAY_CALIBRATION)
+                    .bind(bay_id)
+                    .bind(self.now_us())
+                    .bind($crate::storage::body::to_i64("sensor_revision", sensor_revision)?)
+                    .bind(calibration.to_string())
+                    .fetch_optional(self.writer())
+                    .await?;
+                row.map(|r| Self::bay_row(&r)).transpose()
+            }
+
+            async fn list_bay_calibrations(
+                &self,
+                bay_id: &str,
+                limit: u32,
+            ) -> Result<Vec<JobRecord>> {
+                let limit = check_limit(limit)?;
+                let rows = sqlx::query(sql::LIST_BAY_CALIBRATIONS)
+                    .bind(bay_id)
+                    .bind(limit)
+                    .fetch_all(self.reader())
+                    .await?;
+                rows.iter()
+                    .map(|r| Self::job_row(r)?.into_record())
+                    .collect()
+            }
+
+            async fn get_bay_calibration(
+                &self,
+                bay_id: &str,
+                job_id: &str,
+            ) -> Result<Option<JobRecord>> {
+                let row = sqlx::query(sql::GET_BAY_CALIBRATION)
+                    .bind(bay_id)
+                    .bind(job_id)
+                    .fetch_optional(self.reader())
+                    .await?;
+                row.map(|r| Self::job_row(&r)?.into_record()).transpose()
+            }
+
             async fn prune(&self, policy: RetentionPolicy) -> Result<PruneStats> {
                 let now = self.now_us();
                 let cutoff = |age: Duration| now.saturating_sub(duration_us(age));
@@ -677,6 +870,9 @@ macro_rules! storage_body {
                     .await?;
                 let results = sqlx::query(sql::PRUNE_RESULTS)
                     .bind(cutoff(policy.results))
+                    .execute(&mut *tx)
+                    .await?;
+                sqlx::query(sql::PRUNE_BAY_CALIBRATIONS)
                     .execute(&mut *tx)
                     .await?;
                 tx.commit().await?;

@@ -53,7 +53,9 @@ pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
 /// How long results are kept unless configured otherwise (90 days).
 pub const DEFAULT_RESULT_RETENTION: Duration = Duration::from_secs(90 * 24 * 3600);
 /// The accepted [`NewResult::source`] values.
-pub const RESULT_SOURCES: [&str; 2] = ["locate", "job"];
+pub const RESULT_SOURCES: [&str; 3] = ["locate", "job", "plc"];
+/// Most bays a site keeps (what `list_bays` returns at most).
+pub const MAX_BAYS: u32 = 1000;
 /// The accepted [`NewResult::outcome`] values.
 pub const RESULT_OUTCOMES: [&str; 3] = ["found", "not_found", "error"];
 
@@ -75,6 +77,9 @@ pub enum StorageError {
     /// The original request with this idempotency key is still being processed.
     #[error("a request with this idempotency key is still being processed")]
     IdempotencyInFlight,
+    /// Another bay already has this `plc_number`.
+    #[error("plc_number {plc_number} is already bay {bay_id:?}'s")]
+    PlcNumberTaken { plc_number: u16, bay_id: String },
     #[error("invalid cursor")]
     InvalidCursor,
     #[error("invalid argument: {0}")]
@@ -91,6 +96,8 @@ pub type Result<T, E = StorageError> = std::result::Result<T, E>;
 pub struct NewCapture {
     /// The scan in its stored form (its layers and samples are counted).
     pub scan: EncodedScan,
+    /// The bay it was scanned at (plain text: deleting the bay keeps it).
+    pub bay_id: Option<String>,
 }
 
 /// A stored capture's metadata.
@@ -105,6 +112,8 @@ pub struct CaptureMeta {
     pub sha256: String,
     /// Size of the stored scan.
     pub size_bytes: u64,
+    /// The bay it was scanned at.
+    pub bay_id: Option<String>,
 }
 
 /// A stored capture with its scan.
@@ -129,6 +138,60 @@ pub struct Page<T> {
     pub items: Vec<T>,
     /// Pass back to get the next page; `None` on the last page.
     pub next_cursor: Option<String>,
+}
+
+/// A bay to create or replace: one loading bay's rig.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewBay {
+    /// A slug, `[a-z0-9][a-z0-9-]{0,62}` (checked by the caller).
+    pub id: String,
+    /// Unique among bays: how a PLC addresses the bay.
+    pub plc_number: Option<u16>,
+    /// The bay's settings document (sensor, port, reference, tolerance,
+    /// method, description). Its `sensor` member is compared with the
+    /// stored one: a change marks the applied calibration stale.
+    pub settings: serde_json::Value,
+}
+
+/// A stored bay.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BayRecord {
+    pub id: String,
+    /// 1 when created; every change (a replacement, an applied
+    /// calibration) adds one.
+    pub revision: u64,
+    pub created_at: OffsetDateTime,
+    pub updated_at: OffsetDateTime,
+    pub plc_number: Option<u16>,
+    pub settings: serde_json::Value,
+    /// The revision at which the nominal sensor pose last changed.
+    pub sensor_revision: u64,
+    /// The applied calibration's document (it names the `sensor_revision`
+    /// it was measured at); `None` when none was applied.
+    pub calibration: Option<serde_json::Value>,
+}
+
+impl BayRecord {
+    /// The `sensor_revision` the applied calibration was measured at.
+    pub fn calibration_sensor_revision(&self) -> Option<u64> {
+        self.calibration
+            .as_ref()
+            .and_then(|c| c.get("sensor_revision"))
+            .and_then(|r| r.as_u64())
+    }
+
+    /// An applied calibration measured against a sensor pose since replaced.
+    pub fn calibration_is_stale(&self) -> bool {
+        self.calibration.is_some()
+            && self.calibration_sensor_revision() != Some(self.sensor_revision)
+    }
+}
+
+/// What [`Storage::put_bay`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BayPut {
+    Created(BayRecord),
+    Replaced(BayRecord),
 }
 
 /// A job's state.
@@ -509,8 +572,15 @@ pub trait Storage: Send + Sync + 'static {
     ) -> Result<Option<CaptureMeta>>;
     async fn get_capture(&self, id: &str) -> Result<Option<Capture>>;
     async fn get_capture_meta(&self, id: &str) -> Result<Option<CaptureMeta>>;
-    /// Newest first; `limit` in 1..=1000.
-    async fn list_captures(&self, cursor: Option<&str>, limit: u32) -> Result<Page<CaptureMeta>>;
+    /// Newest first; `limit` in 1..=1000; with `bay`, only that bay's.
+    async fn list_captures(
+        &self,
+        cursor: Option<&str>,
+        limit: u32,
+        bay: Option<&str>,
+    ) -> Result<Page<CaptureMeta>>;
+    /// The newest capture of a bay, with its scan.
+    async fn newest_bay_capture(&self, bay_id: &str) -> Result<Option<Capture>>;
     /// Deletes a capture unless a queued or running job refers to it.
     async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion>;
 
@@ -588,6 +658,33 @@ pub trait Storage: Send + Sync + 'static {
     /// Records one delivery attempt of a job's callback; false if the
     /// callback was not pending.
     async fn record_callback(&self, job_id: &str, outcome: CallbackOutcome) -> Result<bool>;
+
+    /// Creates or replaces a bay in one transaction: a replacement bumps the
+    /// revision, and one whose `settings.sensor` differs from the stored one
+    /// moves `sensor_revision` to the new revision (the applied calibration
+    /// becomes stale). [`StorageError::PlcNumberTaken`] if another bay has
+    /// its `plc_number`.
+    async fn put_bay(&self, bay: NewBay) -> Result<BayPut>;
+    async fn get_bay(&self, id: &str) -> Result<Option<BayRecord>>;
+    async fn get_bay_by_plc(&self, plc_number: u16) -> Result<Option<BayRecord>>;
+    /// Every bay (at most [`MAX_BAYS`]), by id.
+    async fn list_bays(&self) -> Result<Vec<BayRecord>>;
+    /// Deletes a bay and its list of calibration runs; its captures, jobs
+    /// and results stay. False if there was no such bay.
+    async fn delete_bay(&self, id: &str) -> Result<bool>;
+    /// Applies a calibration document to a bay (bumping its revision), if
+    /// the bay's `sensor_revision` is still `sensor_revision`: `None` if the
+    /// bay is gone or its sensor pose changed since.
+    async fn set_bay_calibration(
+        &self,
+        bay_id: &str,
+        sensor_revision: u64,
+        calibration: &serde_json::Value,
+    ) -> Result<Option<BayRecord>>;
+    /// A bay's calibration runs (jobs whose request has `"kind":
+    /// "calibration"` and this `bay`, recorded at enqueue), newest first.
+    async fn list_bay_calibrations(&self, bay_id: &str, limit: u32) -> Result<Vec<JobRecord>>;
+    async fn get_bay_calibration(&self, bay_id: &str, job_id: &str) -> Result<Option<JobRecord>>;
 
     /// Deletes what is older than the policy allows (see [`RetentionPolicy`]);
     /// a capture that a queued or running job refers to is never deleted.
@@ -754,11 +851,57 @@ pub(crate) struct CaptureRow {
     pub samples: i64,
     pub sha256: String,
     pub size_bytes: i64,
+    pub bay_id: Option<String>,
+}
+
+/// A bay row as stored.
+pub(crate) struct BayRow {
+    pub id: String,
+    pub revision: i64,
+    pub created_at_us: i64,
+    pub updated_at_us: i64,
+    pub plc_number: Option<i64>,
+    pub settings: String,
+    pub sensor_revision: i64,
+    pub calibration: Option<String>,
+}
+
+impl BayRow {
+    pub(crate) fn into_record(self) -> Result<BayRecord> {
+        let plc_number = self
+            .plc_number
+            .map(|n| {
+                u16::try_from(n).map_err(|_| StorageError::Corrupt(format!("plc_number = {n}")))
+            })
+            .transpose()?;
+        Ok(BayRecord {
+            revision: to_u64("revision", self.revision)?,
+            created_at: from_us(self.created_at_us)?,
+            updated_at: from_us(self.updated_at_us)?,
+            plc_number,
+            settings: parse_json("bay settings", &self.settings)?,
+            sensor_revision: to_u64("sensor_revision", self.sensor_revision)?,
+            calibration: self
+                .calibration
+                .as_deref()
+                .map(|c| parse_json("bay calibration", c))
+                .transpose()?,
+            id: self.id,
+        })
+    }
+}
+
+/// The bay of a calibration job request (`"kind": "calibration"`, `"bay"`).
+pub(crate) fn calibration_bay(request: &serde_json::Value) -> Option<&str> {
+    (request.get("kind")?.as_str()? == "calibration")
+        .then(|| request.get("bay")?.as_str())
+        .flatten()
 }
 
 impl CaptureRow {
     pub(crate) fn into_meta(self) -> Result<CaptureMeta> {
         Ok(CaptureMeta {
+            bay_id: self.bay_id,
             created_at: from_us(self.created_at_us)?,
             layers: to_u64("layers", self.layers)?,
             samples: to_u64("samples", self.samples)?,
@@ -805,9 +948,11 @@ pub(crate) fn prepare_result(r: NewResult, now_us: i64) -> Result<ResultInsert> 
     match (r.source.as_str(), &r.job_id, r.position_index) {
         ("job", None, _) => return bad("a job's result needs its job_id".into()),
         ("job", _, None) => return bad("a job's result needs its position_index".into()),
-        ("locate", Some(_), _) => return bad("a direct locate's result has no job_id".into()),
-        ("locate", _, Some(_)) => {
-            return bad("a direct locate's result has no position_index".into())
+        ("locate" | "plc", Some(_), _) => {
+            return bad("a direct or PLC locate's result has no job_id".into())
+        }
+        ("locate" | "plc", _, Some(_)) => {
+            return bad("a direct or PLC locate's result has no position_index".into())
         }
         _ => {}
     }

@@ -30,6 +30,11 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
         "position results",
         include_str!("../../migrations/postgres/0003_position_results.sql"),
     ),
+    (
+        4,
+        "bays",
+        include_str!("../../migrations/postgres/0004_bays.sql"),
+    ),
 ];
 
 /// Serialises enqueue, capture deletion and pruning (per schema).

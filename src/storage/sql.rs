@@ -16,7 +16,7 @@ pub(crate) use job_columns;
 
 macro_rules! capture_columns {
     () => {
-        "id, created_at_us, layers, samples, sha256, size_bytes"
+        "id, created_at_us, layers, samples, sha256, size_bytes, bay_id"
     };
 }
 
@@ -50,8 +50,8 @@ pub(crate) use claim_set;
 pub(crate) const PING: &str = "SELECT 1";
 
 pub(crate) const INSERT_CAPTURE: &str =
-    "INSERT INTO captures (id, created_at_us, layers, samples, sha256, size_bytes, body) \
-     VALUES ($1, $2, $3, $4, $5, $6, $7)";
+    "INSERT INTO captures (id, created_at_us, layers, samples, sha256, size_bytes, body, bay_id) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8)";
 /// `$1` id, `$2` the sha256 the body must still have, then the new values.
 pub(crate) const REPLACE_CAPTURE: &str =
     "UPDATE captures SET layers = $3, samples = $4, sha256 = $5, size_bytes = $6, body = $7 \
@@ -66,13 +66,71 @@ pub(crate) const GET_CAPTURE_META: &str = concat!(
     capture_columns!(),
     " FROM captures WHERE id = $1"
 );
-/// `$1` cursor time or NULL, `$2` cursor id, `$3` limit.
+/// `$1` cursor time or NULL, `$2` cursor id, `$3` limit, `$4` bay or NULL.
 pub(crate) const LIST_CAPTURES: &str = concat!(
     "SELECT ",
     capture_columns!(),
     " FROM captures WHERE ($1 IS NULL OR created_at_us < $1 OR (created_at_us = $1 AND id < $2)) \
+     AND ($4 IS NULL OR bay_id = $4) \
      ORDER BY created_at_us DESC, id DESC LIMIT $3"
 );
+pub(crate) const NEWEST_BAY_CAPTURE: &str = concat!(
+    "SELECT ",
+    capture_columns!(),
+    ", body FROM captures WHERE bay_id = $1 ORDER BY created_at_us DESC, id DESC LIMIT 1"
+);
+
+macro_rules! bay_columns {
+    () => {
+        "id, revision, created_at_us, updated_at_us, plc_number, settings, sensor_revision, calibration"
+    };
+}
+pub(crate) const GET_BAY: &str = concat!("SELECT ", bay_columns!(), " FROM bays WHERE id = $1");
+pub(crate) const GET_BAY_BY_PLC: &str = concat!(
+    "SELECT ",
+    bay_columns!(),
+    " FROM bays WHERE plc_number = $1"
+);
+pub(crate) const LIST_BAYS: &str =
+    concat!("SELECT ", bay_columns!(), " FROM bays ORDER BY id LIMIT $1");
+pub(crate) const PLC_NUMBER_OWNER: &str = "SELECT id FROM bays WHERE plc_number = $1 AND id <> $2";
+/// `$1` id, `$2` now, `$3` plc number, `$4` settings.
+pub(crate) const INSERT_BAY: &str = concat!(
+    "INSERT INTO bays (id, revision, created_at_us, updated_at_us, plc_number, settings, sensor_revision) \
+     VALUES ($1, 1, $2, $2, $3, $4, 1) RETURNING ",
+    bay_columns!()
+);
+/// `$1` id, `$2` now, `$3` plc number, `$4` settings, `$5` whether the sensor changed,
+/// `$6` the revision it must still have.
+pub(crate) const REPLACE_BAY: &str = concat!(
+    "UPDATE bays SET revision = revision + 1, updated_at_us = $2, plc_number = $3, settings = $4, \
+     sensor_revision = CASE WHEN $5 THEN revision + 1 ELSE sensor_revision END \
+     WHERE id = $1 AND revision = $6 RETURNING ",
+    bay_columns!()
+);
+/// `$1` id, `$2` now, `$3` the sensor revision it must still have, `$4` the calibration.
+pub(crate) const SET_BAY_CALIBRATION: &str = concat!(
+    "UPDATE bays SET revision = revision + 1, updated_at_us = $2, calibration = $4 \
+     WHERE id = $1 AND sensor_revision = $3 RETURNING ",
+    bay_columns!()
+);
+pub(crate) const DELETE_BAY: &str = "DELETE FROM bays WHERE id = $1";
+pub(crate) const DELETE_BAY_CALIBRATIONS: &str = "DELETE FROM bay_calibrations WHERE bay_id = $1";
+pub(crate) const INSERT_BAY_CALIBRATION: &str =
+    "INSERT INTO bay_calibrations (job_id, bay_id, created_at_us) VALUES ($1, $2, $3)";
+pub(crate) const LIST_BAY_CALIBRATIONS: &str = concat!(
+    "SELECT ",
+    job_columns!(),
+    " FROM jobs WHERE id IN (SELECT job_id FROM bay_calibrations WHERE bay_id = $1) \
+     ORDER BY created_at_us DESC, id DESC LIMIT $2"
+);
+pub(crate) const GET_BAY_CALIBRATION: &str = concat!(
+    "SELECT ",
+    job_columns!(),
+    " FROM jobs WHERE id = $2 AND id IN (SELECT job_id FROM bay_calibrations WHERE bay_id = $1)"
+);
+pub(crate) const PRUNE_BAY_CALIBRATIONS: &str =
+    "DELETE FROM bay_calibrations WHERE job_id NOT IN (SELECT id FROM jobs)";
 pub(crate) const CAPTURE_EXISTS: &str = "SELECT COUNT(*) FROM captures WHERE id = $1";
 pub(crate) const CAPTURE_REFERENCES: &str =
     "SELECT COUNT(*) FROM job_captures jc JOIN jobs j ON j.id = jc.job_id \

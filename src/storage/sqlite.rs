@@ -35,6 +35,11 @@ const MIGRATIONS: &[(i64, &str, &str)] = &[
         "position results",
         include_str!("../../migrations/sqlite/0003_position_results.sql"),
     ),
+    (
+        4,
+        "bays",
+        include_str!("../../migrations/sqlite/0004_bays.sql"),
+    ),
 ];
 
 /// SQLite storage (see the module docs).

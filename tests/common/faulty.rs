@@ -152,11 +152,69 @@ impl Storage for FaultyStorage {
     async fn get_capture_meta(&self, id: &str) -> Result<Option<CaptureMeta>> {
         guarded!(self, "get_capture_meta", self.inner.get_capture_meta(id))
     }
-    async fn list_captures(&self, cursor: Option<&str>, limit: u32) -> Result<Page<CaptureMeta>> {
+    async fn list_captures(
+        &self,
+        cursor: Option<&str>,
+        limit: u32,
+        bay: Option<&str>,
+    ) -> Result<Page<CaptureMeta>> {
         guarded!(
             self,
             "list_captures",
-            self.inner.list_captures(cursor, limit)
+            self.inner.list_captures(cursor, limit, bay)
+        )
+    }
+    async fn newest_bay_capture(&self, bay_id: &str) -> Result<Option<Capture>> {
+        guarded!(
+            self,
+            "newest_bay_capture",
+            self.inner.newest_bay_capture(bay_id)
+        )
+    }
+    async fn put_bay(&self, bay: NewBay) -> Result<BayPut> {
+        guarded!(self, "put_bay", self.inner.put_bay(bay.clone()))
+    }
+    async fn get_bay(&self, id: &str) -> Result<Option<BayRecord>> {
+        guarded!(self, "get_bay", self.inner.get_bay(id))
+    }
+    async fn get_bay_by_plc(&self, plc_number: u16) -> Result<Option<BayRecord>> {
+        guarded!(
+            self,
+            "get_bay_by_plc",
+            self.inner.get_bay_by_plc(plc_number)
+        )
+    }
+    async fn list_bays(&self) -> Result<Vec<BayRecord>> {
+        guarded!(self, "list_bays", self.inner.list_bays())
+    }
+    async fn delete_bay(&self, id: &str) -> Result<bool> {
+        guarded!(self, "delete_bay", self.inner.delete_bay(id))
+    }
+    async fn set_bay_calibration(
+        &self,
+        bay_id: &str,
+        sensor_revision: u64,
+        calibration: &serde_json::Value,
+    ) -> Result<Option<BayRecord>> {
+        guarded!(
+            self,
+            "set_bay_calibration",
+            self.inner
+                .set_bay_calibration(bay_id, sensor_revision, calibration)
+        )
+    }
+    async fn list_bay_calibrations(&self, bay_id: &str, limit: u32) -> Result<Vec<JobRecord>> {
+        guarded!(
+            self,
+            "list_bay_calibrations",
+            self.inner.list_bay_calibrations(bay_id, limit)
+        )
+    }
+    async fn get_bay_calibration(&self, bay_id: &str, job_id: &str) -> Result<Option<JobRecord>> {
+        guarded!(
+            self,
+            "get_bay_calibration",
+            self.inner.get_bay_calibration(bay_id, job_id)
         )
     }
     async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion> {
