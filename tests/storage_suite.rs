@@ -15,9 +15,9 @@ use portloc::jobs::{
     PositionRun,
 };
 use portloc::storage::{
-    sha256_hex, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, EncodedScan, Idempotency,
-    JobStatus, ManualClock, NewCapture, NewJob, NewResult, PgStorage, PositionRecord,
-    RetentionPolicy, SqliteStorage, Storage, StorageError, StorageOptions,
+    sha256_hex, BayPut, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, EncodedScan,
+    Idempotency, JobStatus, ManualClock, NewBay, NewCapture, NewJob, NewResult, PgStorage,
+    PositionRecord, RetentionPolicy, SqliteStorage, Storage, StorageError, StorageOptions,
 };
 use serde_json::{json, Value};
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -298,6 +298,8 @@ suite!(
     runner_releases_at_shutdown,
     runner_finishes_within_grace,
     runner_delivers_callbacks,
+    bays_revisions_stale_and_plc_numbers,
+    bay_captures_and_calibrations,
 );
 
 // ---------------------------------------------------------------------------
@@ -2618,4 +2620,196 @@ async fn sqlite_file_lives_in_the_data_dir_in_wal_mode_and_persists() {
         storage.get_job(&id).await.unwrap().unwrap().status,
         JobStatus::Queued
     );
+}
+
+// ---------------------------------------------------------------------------
+// Bays
+
+fn bay(id: &str, plc: Option<u16>, x_mm: f64) -> NewBay {
+    NewBay {
+        id: id.into(),
+        plc_number: plc,
+        settings: json!({"sensor": {"x_mm": x_mm, "y_mm": 305.0, "yaw_deg": 90.0}, "tolerance_mm": 1.0}),
+    }
+}
+
+async fn bays_revisions_stale_and_plc_numbers(h: &Harness) {
+    let BayPut::Created(a) = h
+        .storage
+        .put_bay(bay("bay-7", Some(7), 302.0))
+        .await
+        .unwrap()
+    else {
+        panic!("a new bay is created")
+    };
+    assert_eq!(
+        (a.revision, a.sensor_revision, a.plc_number),
+        (1, 1, Some(7))
+    );
+    assert!(a.calibration.is_none() && !a.calibration_is_stale());
+    // another bay cannot take plc_number 7, and nothing of it is stored
+    match h.storage.put_bay(bay("bay-8", Some(7), 0.0)).await {
+        Err(StorageError::PlcNumberTaken {
+            plc_number: 7,
+            bay_id,
+        }) => assert_eq!(bay_id, "bay-7"),
+        other => panic!("expected PlcNumberTaken, got {other:?}"),
+    }
+    assert!(h.storage.get_bay("bay-8").await.unwrap().is_none());
+    // a calibration, applied at sensor revision 1
+    let doc = json!({"id": "job_1", "sensor_revision": 1});
+    let b = h
+        .storage
+        .set_bay_calibration("bay-7", 1, &doc)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(b.revision, 2);
+    assert!(!b.calibration_is_stale());
+    // a wrong sensor revision applies nothing
+    assert!(h
+        .storage
+        .set_bay_calibration("bay-7", 5, &doc)
+        .await
+        .unwrap()
+        .is_none());
+    // the same sensor with other settings: revision + 1, the calibration holds
+    let mut same = bay("bay-7", Some(7), 302.0);
+    same.settings["tolerance_mm"] = json!(2.0);
+    let BayPut::Replaced(c) = h.storage.put_bay(same).await.unwrap() else {
+        panic!("an existing bay is replaced")
+    };
+    assert_eq!((c.revision, c.sensor_revision), (3, 1));
+    assert!(!c.calibration_is_stale());
+    // a new sensor pose: the calibration goes stale
+    let BayPut::Replaced(d) = h.storage.put_bay(bay("bay-7", None, 310.0)).await.unwrap() else {
+        panic!("replaced")
+    };
+    assert_eq!((d.revision, d.sensor_revision, d.plc_number), (4, 4, None));
+    assert!(d.calibration_is_stale());
+    // plc_number 7 is free again, and bay-8 can take it; it is found by it
+    h.storage.put_bay(bay("bay-8", Some(7), 0.0)).await.unwrap();
+    assert_eq!(
+        h.storage.get_bay_by_plc(7).await.unwrap().unwrap().id,
+        "bay-8"
+    );
+    assert!(h.storage.get_bay_by_plc(9).await.unwrap().is_none());
+    let ids: Vec<String> = h
+        .storage
+        .list_bays()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|b| b.id)
+        .collect();
+    assert_eq!(ids, ["bay-7", "bay-8"]);
+    assert!(h.storage.delete_bay("bay-8").await.unwrap());
+    assert!(!h.storage.delete_bay("bay-8").await.unwrap());
+    assert!(h.storage.get_bay_by_plc(7).await.unwrap().is_none());
+}
+
+async fn bay_captures_and_calibrations(h: &Harness) {
+    h.storage
+        .put_bay(bay("bay-1", Some(1), 302.0))
+        .await
+        .unwrap();
+    let body = br#"{"sensor":{"x_mm":0,"y_mm":0,"yaw_deg":0},"layers":[{"z_mm":1,"angle_deg":[1],"distance_mm":[100]}]}"#;
+    let mut ids = Vec::new();
+    for (i, bay_id) in [Some("bay-1"), None, Some("bay-1"), Some("bay-2")]
+        .into_iter()
+        .enumerate()
+    {
+        let meta = h
+            .storage
+            .put_capture(NewCapture {
+                scan: EncodedScan::encode(&scan_from(body)),
+                bay_id: bay_id.map(String::from),
+            })
+            .await
+            .unwrap();
+        assert_eq!(meta.bay_id.as_deref(), bay_id);
+        ids.push(meta.id);
+        h.clock.advance(Duration::from_secs(1 + i as u64));
+    }
+    let newest = h
+        .storage
+        .newest_bay_capture("bay-1")
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(newest.meta.id, ids[2]);
+    assert!(h
+        .storage
+        .newest_bay_capture("bay-9")
+        .await
+        .unwrap()
+        .is_none());
+    let listed: Vec<String> = h
+        .storage
+        .list_captures(None, 10, Some("bay-1"))
+        .await
+        .unwrap()
+        .items
+        .into_iter()
+        .map(|m| m.id)
+        .collect();
+    assert_eq!(listed, [ids[2].clone(), ids[0].clone()]);
+    assert_eq!(
+        h.storage
+            .list_captures(None, 10, None)
+            .await
+            .unwrap()
+            .items
+            .len(),
+        4
+    );
+    // a calibration is a job whose request names its bay
+    let cal = enqueue(
+        h,
+        json!({"kind": "calibration", "bay": "bay-1", "positions": []}),
+    )
+    .await;
+    h.clock.advance(SECOND);
+    let other = enqueue(
+        h,
+        json!({"kind": "calibration", "bay": "bay-2", "positions": []}),
+    )
+    .await;
+    let plain = enqueue(h, json!({"positions": [], "bay": "bay-1"})).await;
+    let listed: Vec<String> = h
+        .storage
+        .list_bay_calibrations("bay-1", 10)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|j| j.id)
+        .collect();
+    assert_eq!(listed, [cal.clone()]);
+    assert!(h
+        .storage
+        .get_bay_calibration("bay-1", &cal)
+        .await
+        .unwrap()
+        .is_some());
+    assert!(h
+        .storage
+        .get_bay_calibration("bay-1", &other)
+        .await
+        .unwrap()
+        .is_none());
+    assert!(h
+        .storage
+        .get_bay_calibration("bay-1", &plain)
+        .await
+        .unwrap()
+        .is_none());
+    // deleting the bay forgets its calibration runs, not its captures
+    assert!(h.storage.delete_bay("bay-1").await.unwrap());
+    assert!(h
+        .storage
+        .list_bay_calibrations("bay-1", 10)
+        .await
+        .unwrap()
+        .is_empty());
+    assert!(h.storage.get_capture(&ids[0]).await.unwrap().is_some());
 }

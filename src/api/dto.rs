@@ -930,6 +930,25 @@ pub struct ResultRequestDto {
     pub callback_url: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub position: Option<ResultPositionDto>,
+    /// The bay the locate went through.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bay: Option<String>,
+    /// `"calibration"` for a position of a bay's calibration run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
+    /// For a PLC's locate: its trigger.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plc: Option<PlcTriggerDto>,
+}
+
+/// The Modbus command block that triggered a PLC's locate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PlcTriggerDto {
+    pub request_id: u16,
+    pub plc_number: u16,
+    /// The newest capture had to be at most this old (none: any age).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_age_s: Option<u64>,
 }
 
 /// What a recorded locate answered: the port, or the problem.

@@ -20,7 +20,7 @@ use utoipa::OpenApi;
         JobStatusDto, PositionStatusDto, JobErrorDto, JobPositionOut, FusedDto, PositionErrorDto, JobMetricsDto, CallbackStatusDto, CallbackDto, JobOut, JobList,
         ResultSourceDto, ResultOutcomeDto, ResultMetaDto, ResultList, ResultResponseDto, ResultPositionDto, ResultRequestDto, ResultOut,
         ReadinessStatusDto, ReadinessStorageDto, ReadinessWorkersDto, Readiness, ProblemTypeDoc, RosbridgeOpDto, LaserScanDto, RosbridgeMessageDto,
-        SensorFrameDto, BayRefDto, CalibrationStateDto, crate::api::bays::BayIn, crate::api::bays::BayOut, crate::api::bays::BayList, crate::api::bays::BayCalibrationOut,
+        SensorFrameDto, BayRefDto, PlcTriggerDto, CalibrationStateDto, crate::api::bays::BayIn, crate::api::bays::BayOut, crate::api::bays::BayList, crate::api::bays::BayCalibrationOut,
         crate::api::bays::CorrectionDto, crate::api::bays::CalibrationIn, crate::api::bays::CalibrationPositionIn, crate::api::bays::CalibrationOut, crate::api::bays::CalibrationList,
         crate::api::bays::CalibrationAccepted, crate::api::bays::CalibrationStatusDto, crate::api::bays::CalibrationPositionOut, crate::api::bays::ResidualsDto, crate::api::bays::ResidualDto
     )),

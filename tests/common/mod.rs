@@ -10,6 +10,8 @@ pub struct TestApp {
     pub base: String,
     pub client: reqwest::Client,
     pub _dir: tempfile::TempDir,
+    /// Where the Modbus face listens, when the config turned it on.
+    pub modbus_addr: Option<std::net::SocketAddr>,
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
 }
 
@@ -85,6 +87,7 @@ pub async fn spawn_app_with(mut f: impl FnMut(&mut Config)) -> TestApp {
     f(&mut cfg);
     let app = Application::build(cfg).await.expect("the service starts");
     let addr = app.local_addr();
+    let modbus_addr = app.modbus_addr();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(app.run_until(async move {
         let _ = rx.await;
@@ -94,6 +97,7 @@ pub async fn spawn_app_with(mut f: impl FnMut(&mut Config)) -> TestApp {
         base: format!("http://{addr}"),
         client: reqwest::Client::builder().build().unwrap(),
         _dir: dir,
+        modbus_addr,
         shutdown: Some(tx),
     }
 }
@@ -114,6 +118,7 @@ pub async fn spawn_app_on(
     let listener = tokio::net::TcpListener::bind(cfg.addr).await.expect("bind");
     let app = Application::with_parts(cfg, listener, storage).expect("the service starts");
     let addr = app.local_addr();
+    let modbus_addr = app.modbus_addr();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(app.run_until(async move {
         let _ = rx.await;
@@ -123,6 +128,7 @@ pub async fn spawn_app_on(
         base: format!("http://{addr}"),
         client: reqwest::Client::builder().build().unwrap(),
         _dir: dir,
+        modbus_addr,
         shutdown: Some(tx),
     }
 }
