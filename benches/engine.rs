@@ -30,7 +30,7 @@ fn paper_capture() -> Vec<u8> {
 fn bench(c: &mut Criterion) {
     let body = paper_capture();
     let req: LocateRequest = api::decode_json(&body).unwrap();
-    let scan: engine::Scan = req.scan.clone().unwrap().into();
+    let scan: engine::Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
     let mut cfg = api::engine_config(&req.options(), Default::default());
     let mut g = c.benchmark_group("paper_capture");
     g.sample_size(60);

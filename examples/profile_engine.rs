@@ -29,7 +29,7 @@ fn main() {
         for path in &args[1..] {
             let body = load(path);
             let req: LocateRequest = api::decode_json(&body).unwrap();
-            let scan: engine::Scan = req.scan.clone().unwrap().into();
+            let scan: engine::Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
             for m in [Method::Fit, Method::Paper] {
                 let mut cfg = api::engine_config(&req.options(), Default::default());
                 cfg.method = m;
@@ -52,7 +52,7 @@ fn main() {
     if args.get(1).map(String::as_str) == Some("validate") {
         let body = load(path);
         let req: LocateRequest = api::decode_json(&body).unwrap();
-        let scan: engine::Scan = req.scan.clone().unwrap().into();
+        let scan: engine::Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
         let limits = engine::ScanLimits::default();
         let mut t = Vec::new();
         for _ in 0..2000 {
@@ -71,7 +71,7 @@ fn main() {
     let iters: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(2000);
     let body = load(path);
     let req: LocateRequest = api::decode_json(&body).unwrap();
-    let scan: engine::Scan = req.scan.clone().unwrap().into();
+    let scan: engine::Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
     let mut cfg = api::engine_config(&req.options(), Default::default());
     cfg.method = method;
     let mut t = Vec::with_capacity(iters);

@@ -22,7 +22,7 @@ fn peer_readings_reproduce_the_peer_within_half_a_millimetre() {
     for f in index() {
         let name = f["name"].as_str().unwrap();
         let req: LocateRequest = decode_json(&fixture(name)).unwrap();
-        let scan: engine::Scan = req.scan.clone().unwrap().into();
+        let scan: engine::Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
         let mut cfg = engine_config(&req.options(), Default::default());
         cfg.method = Method::Paper;
         let default_readings = engine::locate(&scan, &cfg);

@@ -29,7 +29,9 @@ fn decode_locate(data: &[u8]) {
     let _ = api::check_source(&req);
     let opts = req.options();
     if let Some(scan) = req.scan {
-        let scan: engine::Scan = scan.into();
+        let Ok(scan) = scan.into_scan(None, "/scan") else {
+            return;
+        };
         if let Ok(resp) = api::locate(&scan, &opts, ScanLimits::default()) {
             let c = resp.center_mm;
             assert!(
@@ -128,7 +130,7 @@ fn decode_locate_tiny_seed_finds_the_port() {
     .unwrap();
     let req: LocateRequest = api::decode_json(&data).unwrap();
     let opts = req.options();
-    let scan: engine::Scan = req.scan.unwrap().into();
+    let scan: engine::Scan = req.scan.unwrap().into_scan(None, "/scan").unwrap();
     let resp = api::locate(&scan, &opts, ScanLimits::default()).unwrap();
     assert!(
         (resp.center_mm.x - 305.0).abs() < 3.0,

@@ -166,7 +166,7 @@ async fn cbor_gives_the_json_answer_and_its_failures_are_problems() {
         assert!(p.starts_with(&format!("/scan/layers/{layer}")), "{v}");
     }
     let mut nan = req.clone();
-    nan.scan.as_mut().unwrap().sensor.x_mm = f64::NAN;
+    nan.scan.as_mut().unwrap().sensor.as_mut().unwrap().x_mm = f64::NAN;
     let (s, _, v) = post(&app, "application/cbor", false, to_cbor(&nan)).await;
     assert_eq!(s, 422, "{v}");
 

@@ -43,6 +43,11 @@ fn full_job() -> Value {
     j
 }
 
+fn full_calibration() -> Value {
+    let p = |l: &str| json!({"label": l, "scan": small_scan(), "truth_mm": {"x": 305.0, "y": 0.0, "z": 170.0}});
+    json!({"positions": [p("a"), p("b"), p("c")], "apply": true, "truth_sigma_mm": 0.05})
+}
+
 fn laserscan() -> Value {
     json!({"angle_min": 0.0, "angle_increment": 0.01, "range_min": 0.1, "range_max": 12.0,
            "ranges": [0.3, 0.31], "intensities": [47.0, 47.0]})
@@ -204,7 +209,21 @@ async fn every_object_schema_refuses_an_array_in_its_place() {
         ("/v1/jobs", "application/json", full_job()),
         ("/v1/captures/{id}/layers", "application/json", envelope),
         ("/v1/captures/{id}/layers", "application/json", laserscan()),
+        (
+            "/v1/bays/{bay_id}/calibrations",
+            "application/json",
+            full_calibration(),
+        ),
     ];
+    let bay = json!({"sensor": small_scan()["sensor"], "plc_number": 3});
+    let r = app
+        .client
+        .put(app.url("/v1/bays/b"))
+        .json(&bay)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
     let mut posted_paths = BTreeSet::new();
     let mut covered = BTreeSet::new();
     let mut wanted = BTreeSet::new();
@@ -217,7 +236,7 @@ async fn every_object_schema_refuses_an_array_in_its_place() {
         let url = if *path == "/v1/captures/{id}/layers" {
             layers.clone()
         } else {
-            path.to_string()
+            path.replace("{bay_id}", "b")
         };
         let mut sites = BTreeMap::new();
         object_sites(&spec, schema, base, "", &mut sites);

@@ -26,7 +26,7 @@ fn scene(position: &str, seed: u64) -> (Scan, TruthDto, portloc::api::dto::Locat
         seed,
     )
     .unwrap();
-    let scan: Scan = req.scan.clone().unwrap().into();
+    let scan: Scan = req.scan.clone().unwrap().into_scan(None, "/scan").unwrap();
     (scan, truth, req)
 }
 

@@ -13,7 +13,12 @@ use rand::{Rng, SeedableRng};
 
 fn request(name: &str) -> (Scan, LocateOptions) {
     let mut req: LocateRequest = api::decode_json(&fixture(name)).unwrap();
-    let scan: Scan = req.scan.take().expect("an inline scan").into();
+    let scan: Scan = req
+        .scan
+        .take()
+        .expect("an inline scan")
+        .into_scan(None, "/scan")
+        .unwrap();
     (scan, req.options())
 }
 

@@ -18,7 +18,9 @@ fuzz_target!(|data: &[u8]| {
     let _ = api::check_source(&req);
     let opts = req.options();
     if let Some(scan) = req.scan {
-        let scan: engine::Scan = scan.into();
+        let Ok(scan) = scan.into_scan(None, "/scan") else {
+            return;
+        };
         if let Ok(resp) = api::locate(&scan, &opts, ScanLimits::default()) {
             assert!(
                 resp.center_mm.x.is_finite()

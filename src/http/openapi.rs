@@ -185,6 +185,7 @@ impl utoipa::Modify for CommonResponses {
             let ops = [
                 ("get", item.get.as_mut()),
                 ("post", item.post.as_mut()),
+                ("put", item.put.as_mut()),
                 ("delete", item.delete.as_mut()),
             ];
             for (method, op) in ops {

@@ -28,6 +28,7 @@ fn meta_dto(m: &crate::storage::ResultMeta) -> ResultMetaDto {
         created_at: rfc3339(m.created_at),
         source: match m.source.as_str() {
             "job" => ResultSourceDto::Job,
+            "plc" => ResultSourceDto::Plc,
             _ => ResultSourceDto::Locate,
         },
         job_id: m.job_id.clone(),

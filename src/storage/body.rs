@@ -411,7 +411,7 @@ macro_rules! storage_body {
             }
 
             async fn put_result(&self, result: NewResult) -> Result<ResultMeta> {
-                if result.source != "locate" {
+                if result.source == "job" {
                     return Err(StorageError::InvalidArgument(
                         "a job's position is recorded with record_position".into(),
                     ));

@@ -584,7 +584,7 @@ pub trait Storage: Send + Sync + 'static {
     /// Deletes a capture unless a queued or running job refers to it.
     async fn delete_capture(&self, id: &str) -> Result<CaptureDeletion>;
 
-    /// Records a direct locate's result (`source` `"locate"`) in one
+    /// Records a direct or PLC locate's result (`source` `"locate"` or `"plc"`) in one
     /// statement (it exists whole or not at all), with a new `res_…` id and
     /// the clock's time. A job's position goes through [`Storage::record_position`].
     async fn put_result(&self, result: NewResult) -> Result<ResultMeta>;
