@@ -22,6 +22,7 @@ from pathlib import Path
 import attrs
 
 from portloc_client import AuthenticatedClient, Client
+from portloc_client.api.bays import create_calibration, get_bay, get_calibration, list_bays, put_bay
 from portloc_client.api.captures import create_capture, get_capture, list_captures
 from portloc_client.api.jobs import create_job, get_job, list_jobs
 from portloc_client.api.locate import locate
@@ -30,6 +31,13 @@ from portloc_client.api.results import get_result, list_results
 from portloc_client.errors import UnexpectedStatus
 from portloc_client.models import (
     AngleDirectionDto,
+    BayIn,
+    BayList,
+    BayOut,
+    CalibrationIn,
+    CalibrationPositionIn,
+    CalibrationStateDto,
+    Point3,
     CaptureCreated,
     CaptureOut,
     JobAccepted,
@@ -236,6 +244,42 @@ if r is not None and typed("create port capture", r.parsed, CaptureCreated):
             r.status_code == 200 and l.diagnostics.capture_id == port_cap.id and abs(l.center_mm.x - 305) < 3,
             f"{r.status_code} centre ({l.center_mm.x:.2f}, {l.center_mm.y:.2f}, {l.center_mm.z:.2f}), result {l.result_id}",
         )
+
+# 8b. a bay: created, read, listed; a locate through it names it; a taken
+#     plc_number, a calibration with two positions, an unknown calibration
+bay_body = BayIn(sensor=req.scan.sensor, port=req.port, reference=req.reference, tolerance_mm=5.0, plc_number=7)
+r = call("put bay", put_bay, bay_id="smoke-7", body=bay_body)
+if r is not None and typed("put bay", r.parsed, BayOut):
+    b = r.parsed
+    step("put bay", r.status_code == 201 and b.revision == 1 and b.calibration is None, f"{r.status_code} {b.id} revision {b.revision}")
+    r = call("put bay again", put_bay, bay_id="smoke-7", body=bay_body)
+    if r is not None and typed("put bay again", r.parsed, BayOut):
+        step("put bay again", r.status_code == 200 and r.parsed.revision == 2, f"{r.status_code} revision {r.parsed.revision}")
+    r = call("get bay", get_bay, bay_id="smoke-7")
+    if r is not None and typed("get bay", r.parsed, BayOut):
+        step("get bay", r.parsed.plc_number == 7, f"{r.status_code} plc_number {r.parsed.plc_number}")
+    r = call("list bays", list_bays)
+    if r is not None and typed("list bays", r.parsed, BayList):
+        step("list bays", [x.id for x in r.parsed.items] == ["smoke-7"], f"{r.status_code} {len(r.parsed.items)} bay(s)")
+    r = call("plc_number taken", put_bay, bay_id="smoke-8", body=bay_body)
+    if r is not None and is_problem("plc_number taken", r.parsed, 409, "plc-number-taken"):
+        step("plc_number taken", r.parsed.pointer == "/plc_number", f"{r.status_code} {r.parsed.detail}")
+    if port_cap is not None:
+        r = call("locate through bay", locate, body=LocateRequest(bay="smoke-7", capture_id=port_cap.id))
+        if r is not None and typed("locate through bay", r.parsed, LocateResponse):
+            l = r.parsed
+            ok = not isinstance(l.bay, Unset) and l.bay.id == "smoke-7" and l.bay.calibration_state == CalibrationStateDto.NONE
+            step("locate through bay", r.status_code == 200 and ok, f"{r.status_code} bay {l.bay.id} revision {l.bay.revision}, calibration {l.bay.calibration_state.value}")
+        two = CalibrationIn(positions=[
+            CalibrationPositionIn(label=f"p{i}", capture_id=port_cap.id, truth_mm=Point3(x=305.0, y=0.0, z=170.0))
+            for i in range(2)
+        ])
+        r = call("calibration of two positions", create_calibration, bay_id="smoke-7", body=two)
+        if r is not None and is_problem("calibration of two positions", r.parsed, 422, "validation-failed"):
+            step("calibration of two positions", r.parsed.pointer == "/positions", f"{r.status_code} at {r.parsed.pointer}")
+    r = call("unknown calibration", get_calibration, bay_id="smoke-7", calibration_id="job_missing")
+    if r is not None and is_problem("unknown calibration", r.parsed, 404, "not-found"):
+        step("unknown calibration", True, f"{r.status_code} {r.parsed.detail}")
 
 # 9. an unknown capture in a job: the documented 422 problem pointing at the position's capture_id
 r = call("job unknown capture", create_job, body=JobRequest(positions=[JobPosition(label="x", capture_id="cap_missing")]))

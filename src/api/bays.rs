@@ -242,8 +242,24 @@ pub struct BayOut {
     /// RFC 3339.
     pub created_at: String,
     pub updated_at: String,
-    #[serde(flatten)]
-    pub settings: BayIn,
+    /// The settings as last PUT (see `BayIn`).
+    pub sensor: SensorDto,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub port: Option<PortDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference: Option<ReferenceDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance_mm: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<MethodDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paper: Option<PaperOptionsDto>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plc_number: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+    /// The applied calibration (or the stale one); null when none.
+    #[schema(required = true)]
     pub calibration: Option<BayCalibrationOut>,
 }
 
@@ -301,12 +317,20 @@ impl ResolvedBay {
     }
 
     pub fn out(&self) -> BayOut {
+        let s = self.settings.clone();
         BayOut {
             id: self.id.clone(),
             revision: self.revision,
             created_at: rfc3339(self.created_at),
             updated_at: rfc3339(self.updated_at),
-            settings: self.settings.clone(),
+            sensor: s.sensor,
+            port: s.port,
+            reference: s.reference,
+            tolerance_mm: s.tolerance_mm,
+            method: s.method,
+            paper: s.paper,
+            plc_number: s.plc_number,
+            description: s.description,
             calibration: self.calibration.as_ref().map(|c| BayCalibrationOut {
                 id: c.id.clone(),
                 state: if self.stale {
