@@ -680,6 +680,54 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     )
     .await;
 
+    // --- a bay, calibrated from the three positions: listed with its
+    // calibration state; its row opens the calibration's plot
+    let bay = json!({"sensor": {"x_mm": 302.0, "y_mm": 305.0, "yaw_deg": 90.0},
+                     "port": {"window_deg": [152, 208], "radius_mm": 20.0},
+                     "reference": {"window_deg": [170, 190], "ideal_deg": 180.0},
+                     "plc_number": 4, "description": "gantry 4"});
+    let r = app.client.put(app.url("/v1/bays/bay-4")).json(&bay).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    let cal_positions: Vec<Value> = positions
+        .iter()
+        .map(|p| json!({"label": p["label"], "capture_id": p["capture_id"], "truth_mm": truth["center_mm"]}))
+        .collect();
+    let r = app
+        .post_json("/v1/bays/bay-4/calibrations", json!({"positions": cal_positions}).to_string())
+        .await;
+    assert_eq!(r.status(), 202);
+    let cal: Value = r.json().await.unwrap();
+    let cal_id = cal["id"].as_str().unwrap().to_string();
+    let done = app.poll_job(&cal_id).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    b.wait_for(
+        "the calibrated bay in the list",
+        "return !!document.querySelector('#bays tr[data-bay=\"bay-4\"][data-calibration=\"applied\"]');",
+        json!([]),
+    )
+    .await;
+    let row = b.text("#bays tr[data-bay=\"bay-4\"]").await;
+    assert!(row.contains("gantry 4") && row.contains("applied"), "bay row: {row}");
+    b.click("#bays tr[data-bay=\"bay-4\"]").await;
+    let cal_svg = b
+        .js_async(
+            "const done = arguments[arguments.length - 1];
+             const poll = () => {
+               const p = document.querySelector('#plot'), i = document.querySelector('#plot img');
+               if (p.dataset.state === 'loaded' && i && i.alt.includes(arguments[0]))
+                 fetch(i.src).then(r => r.text()).then(t => done(t)).catch(e => done(String(e)));
+               else setTimeout(poll, 100);
+             };
+             poll();",
+            json!([cal_id]),
+        )
+        .await;
+    assert_eq!(
+        cal_svg.as_str().unwrap_or("").matches("class=\"position\"").count(),
+        3,
+        "the calibration plot shows each position"
+    );
+
     // back to the located result for the picture of the screen
     b.click(&format!("#results tr[data-id=\"{result_id}\"]"))
         .await;

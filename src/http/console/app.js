@@ -20,7 +20,7 @@
     lastOk: 0,
     lastError: null,
     needKey: false,
-    sigs: { results: '', jobs: '', captures: '' },
+    sigs: { results: '', jobs: '', captures: '', bays: '' },
     results: [],
     seen: new Set(),
     bannerSubject: null,
@@ -133,7 +133,7 @@
     state.key = k;
     writeSession(KEY_STORE, k);
     state.needKey = false;
-    state.sigs = { results: '', jobs: '', captures: '' };
+    state.sigs = { results: '', jobs: '', captures: '', bays: '' };
     closeKeyDialog();
     loadInfo().then(refresh);
   }
@@ -250,7 +250,7 @@
         state.needKey = true;
         openKeyDialog('This portloc needs an API key. A read key shows results and jobs; locating needs a write key.', false);
       }
-      state.sigs = { results: '', jobs: '', captures: '' }; // the threshold may have changed
+      state.sigs = { results: '', jobs: '', captures: '', bays: '' }; // the threshold may have changed
       renderBanner();
     } catch (e) {
       if (e.status !== 401) $('#server-info').textContent = '';
@@ -263,16 +263,18 @@
     if (state.inFlight || state.needKey) return;
     state.inFlight = true;
     try {
-      const [r, j, c] = await Promise.allSettled([
+      const [r, j, c, b] = await Promise.allSettled([
         api('/v1/results?limit=20'),
         api('/v1/jobs?limit=20'),
         api('/v1/captures?limit=50'),
+        api('/v1/bays'),
       ]);
       let anyOk = false;
       let err = null;
       if (r.status === 'fulfilled') { anyOk = true; renderResults(r.value); } else { err = err || r.reason; listError('results', r.reason); }
       if (j.status === 'fulfilled') { anyOk = true; renderJobs(j.value); } else { err = err || j.reason; listError('jobs', j.reason); }
       if (c.status === 'fulfilled') { anyOk = true; renderCaptures(c.value); } else { err = err || c.reason; }
+      if (b.status === 'fulfilled') { anyOk = true; renderBays(b.value); } else { err = err || b.reason; listError('bays', b.reason); }
       if (anyOk) state.lastOk = Date.now();
       state.lastError = anyOk ? null : err;
     } finally {
@@ -351,6 +353,33 @@
     else if (p.result || /found|succe|done|ok/.test(st)) cls = 'ok';
     else if (/run/.test(st)) cls = 'busy';
     return el('span', { class: 'pos ' + cls, title: (p.label || '') + ': ' + (st || (p.result ? 'found' : 'pending')) }, p.label || '?');
+  }
+
+  function renderBays(page) {
+    const items = (page && Array.isArray(page.items)) ? page.items : [];
+    const sig = JSON.stringify(items) + (state.selected ? state.selected.id : '');
+    $('#bays-note').textContent = items.length ? items.length + ' bay' + (items.length === 1 ? '' : 's') : '';
+    if (sig === state.sigs.bays) return;
+    state.sigs.bays = sig;
+    if (!items.length) { emptyRow('#bays', 5, 'No bays yet. PUT /v1/bays/{bay_id} makes one; its calibration state shows here.'); return; }
+    const rows = items.map((bay) => {
+      const cal = bay.calibration;
+      const st = cal ? cal.state : 'none';
+      const cls = st === 'applied' ? 'ok' : (st === 'stale' ? 'bad' : 'muted');
+      const badge = el('span', { class: 'badge ' + cls, title: cal ? 'calibration ' + cal.id : 'no calibration applied', text: st });
+      const tr = el('tr', null,
+        el('td', { class: 'nowrap' }, el('strong', { text: bay.id }), bay.description ? el('span', { class: 'muted', text: ' ' + bay.description }) : null),
+        el('td', { class: 'num' }, bay.plc_number === undefined || bay.plc_number === null ? '—' : String(bay.plc_number)),
+        el('td', { class: 'num' }, String(bay.revision)),
+        el('td', null, badge, cal ? el('span', { class: 'muted small', text: ' dx ' + cal.correction.dx_mm.toFixed(2) + ' dy ' + cal.correction.dy_mm.toFixed(2) + ' dz ' + cal.correction.dz_mm.toFixed(2) + ' mm' }) : null),
+        el('td', { class: 'num nowrap' }, fmtTime(bay.updated_at)),
+      );
+      tr.dataset.bay = bay.id;
+      tr.dataset.calibration = st;
+      if (cal) clickable(tr, 'calibration', bay.id + '/' + cal.id);
+      return tr;
+    });
+    $('#bays tbody').replaceChildren(...rows);
   }
 
   function renderJobs(page) {
@@ -525,9 +554,14 @@
     const token = ++state.viewToken;
     state.selected = { kind, id };
     markSelected();
-    const base = kind === 'job' ? '/v1/jobs/' : '/v1/results/';
-    const path = base + encodeURIComponent(id);
-    $('#viewer-title').textContent = (kind === 'job' ? 'job ' : 'result ') + id;
+    let path;
+    if (kind === 'calibration') {
+      const [bay, cal] = id.split('/');
+      path = '/v1/bays/' + encodeURIComponent(bay) + '/calibrations/' + encodeURIComponent(cal);
+    } else {
+      path = (kind === 'job' ? '/v1/jobs/' : '/v1/results/') + encodeURIComponent(id);
+    }
+    $('#viewer-title').textContent = kind + ' ' + id;
     $('#viewer').dataset.kind = kind;
     $('#viewer').dataset.id = id;
     setJson(prefetched || 'loading…');
@@ -774,14 +808,14 @@
     restoreForm();
     $('#locate-form').addEventListener('submit', submitLocate);
     $('#locate-form').addEventListener('input', (ev) => ev.target.classList.remove('invalid'));
-    for (const id of ['#results', '#jobs']) {
+    for (const id of ['#results', '#jobs', '#bays']) {
       $(id).addEventListener('click', onRowActivate);
       $(id).addEventListener('keydown', onRowActivate);
     }
     $('#tab-plot').addEventListener('click', () => showTab('plot'));
     $('#tab-json').addEventListener('click', () => showTab('json'));
     $('#refresh-toggle').addEventListener('click', () => setPaused(!state.paused));
-    $('#refresh-now').addEventListener('click', () => { state.sigs = { results: '', jobs: '', captures: '' }; refresh(); });
+    $('#refresh-now').addEventListener('click', () => { state.sigs = { results: '', jobs: '', captures: '', bays: '' }; refresh(); });
     $('#banner').addEventListener('click', () => {
       const id = $('#banner').dataset.resultId;
       if (id) { showTab('plot'); openDetail('result', id); }
