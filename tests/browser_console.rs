@@ -686,14 +686,23 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
                      "port": {"window_deg": [152, 208], "radius_mm": 20.0},
                      "reference": {"window_deg": [170, 190], "ideal_deg": 180.0},
                      "plc_number": 4, "description": "gantry 4"});
-    let r = app.client.put(app.url("/v1/bays/bay-4")).json(&bay).send().await.unwrap();
+    let r = app
+        .client
+        .put(app.url("/v1/bays/bay-4"))
+        .json(&bay)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 201);
     let cal_positions: Vec<Value> = positions
         .iter()
         .map(|p| json!({"label": p["label"], "capture_id": p["capture_id"], "truth_mm": truth["center_mm"]}))
         .collect();
     let r = app
-        .post_json("/v1/bays/bay-4/calibrations", json!({"positions": cal_positions}).to_string())
+        .post_json(
+            "/v1/bays/bay-4/calibrations",
+            json!({"positions": cal_positions}).to_string(),
+        )
         .await;
     assert_eq!(r.status(), 202);
     let cal: Value = r.json().await.unwrap();
@@ -707,7 +716,10 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     )
     .await;
     let row = b.text("#bays tr[data-bay=\"bay-4\"]").await;
-    assert!(row.contains("gantry 4") && row.contains("applied"), "bay row: {row}");
+    assert!(
+        row.contains("gantry 4") && row.contains("applied"),
+        "bay row: {row}"
+    );
     b.click("#bays tr[data-bay=\"bay-4\"]").await;
     let cal_svg = b
         .js_async(
@@ -723,7 +735,11 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
         )
         .await;
     assert_eq!(
-        cal_svg.as_str().unwrap_or("").matches("class=\"position\"").count(),
+        cal_svg
+            .as_str()
+            .unwrap_or("")
+            .matches("class=\"position\"")
+            .count(),
         3,
         "the calibration plot shows each position"
     );

@@ -636,3 +636,103 @@ async fn revisions_stale_calibrations_and_roll_back() {
     );
     assert_eq!(get(&app, "/v1/bays/bay-5").await.0, 404);
 }
+
+/// A restart keeps the bay, its revision and its applied calibration.
+#[tokio::test]
+async fn a_restart_keeps_bays_and_calibrations() {
+    use portloc::config::Config;
+    use portloc::http::Application;
+    let dir = tempfile::tempdir().unwrap();
+    let start = |dir: std::path::PathBuf| async move {
+        let cfg = Config {
+            addr: "127.0.0.1:0".parse().unwrap(),
+            data_dir: dir,
+            ..Config::default()
+        };
+        let app = Application::build(cfg).await.expect("the service starts");
+        let base = format!("http://{}", app.local_addr());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let running = tokio::spawn(app.run_until(async move {
+            let _ = rx.await;
+        }));
+        (base, tx, running)
+    };
+    let client = reqwest::Client::new();
+    let (base, stop, running) = start(dir.path().to_path_buf()).await;
+    let r = client
+        .put(format!("{base}/v1/bays/kept"))
+        .json(&bay_body(true))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let positions: Vec<Value> = CALIBRATION[..4]
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, y))| {
+            json!({"label": format!("p{i}"), "scan": scan_json(&rig(x, y), 40 + i as u64),
+                                   "truth_mm": {"x": TRUTH[0], "y": TRUTH[1], "z": TRUTH[2]}})
+        })
+        .collect();
+    let r = client
+        .post(format!("{base}/v1/bays/kept/calibrations"))
+        .json(&json!({"positions": positions}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let location = r.json::<Value>().await.unwrap()["location"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    let cal = loop {
+        let v: Value = client
+            .get(format!("{base}{location}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if !["queued", "running"].contains(&v["status"].as_str().unwrap()) {
+            break v;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        // the poll interval, not a wait for a result
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
+    assert_eq!(cal["status"], "succeeded", "{cal}");
+    let before: Value = client
+        .get(format!("{base}/v1/bays/kept"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let _ = stop.send(());
+    running.await.unwrap().unwrap();
+
+    let (base, _stop, _running) = start(dir.path().to_path_buf()).await;
+    let after: Value = client
+        .get(format!("{base}/v1/bays/kept"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(after, before);
+    assert_eq!(after["calibration"]["state"], "applied");
+    let again: Value = client
+        .get(format!("{base}{location}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again["correction"], cal["correction"]);
+    assert_eq!(again["applied"], true);
+}
