@@ -70,6 +70,9 @@ services:
       - portloc-data:/data
     ports:
       - "8080:8080"
+      # The PLC face (Modbus TCP): set PORTLOC_MODBUS_ADDR: "0.0.0.0:5020" and
+      # PORTLOC_MODBUS_ALLOW_HOSTS (the PLCs' IPs or CIDRs), then publish it:
+      # - "5020:5020"
 
   # -------------------------------------------------------------- replicas
   postgres:
