@@ -339,6 +339,27 @@ mod tests {
     }
 
     #[test]
+    fn the_modbus_face_needs_an_allow_list_off_loopback() {
+        let o = |addr: &str, hosts: Option<Vec<&str>>| Overrides {
+            modbus_addr: Some(addr.into()),
+            modbus_allow_hosts: hosts.map(|h| h.into_iter().map(String::from).collect()),
+            ..Default::default()
+        };
+        let c = load(None, &o("127.0.0.1:5020", None)).unwrap();
+        assert_eq!(c.modbus.addr.unwrap().port(), 5020);
+        assert!(c.modbus.allow_hosts.is_empty());
+        let e = load(None, &o("0.0.0.0:5020", None)).unwrap_err().to_string();
+        assert!(e.contains("--modbus-allow-hosts"), "{e}");
+        let c = load(None, &o("0.0.0.0:5020", Some(vec!["10.1.2.0/24", " 192.168.0.7"]))).unwrap();
+        assert_eq!(c.modbus.allow_hosts.len(), 2);
+        assert!(c.modbus.allow_hosts[1].contains(&"192.168.0.7".parse::<std::net::IpAddr>().unwrap()));
+        let e = load(None, &o("0.0.0.0:5020", Some(vec!["plc.local"]))).unwrap_err().to_string();
+        assert!(e.contains("plc.local"), "{e}");
+        assert!(load(None, &o("nowhere", None)).is_err());
+        assert!(load(None, &Overrides::default()).unwrap().modbus.addr.is_none());
+    }
+
+    #[test]
     fn the_example_config_parses() {
         let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("docker/portloc.toml");
         let text = std::fs::read_to_string(p).unwrap();
