@@ -771,7 +771,11 @@ pub fn calibrate(
                 CalibError::InvalidPosition { index, .. }
                 | CalibError::PositionUnexplained { index, .. } => {
                     let label = job.positions.get(*index).map_or("", |p| p.label.as_str());
-                    format!("{e} (position {label:?})")
+                    let text = e.to_string();
+                    let why = text
+                        .strip_prefix(&format!("position {index}: "))
+                        .unwrap_or(&text);
+                    format!("position {label:?}: {why}")
                 }
                 _ => e.to_string(),
             };
