@@ -84,10 +84,28 @@ fn main() {
         .iter()
         .position(|a| a == "--svg")
         .and_then(|i| args.get(i + 1).cloned());
-    let nums: Vec<u64> = args.iter().filter_map(|a| a.parse().ok()).collect();
+    // tuning: --footprint F sets the footprint sigma fraction
+    let value_of = |flag: &str| -> Option<f64> {
+        let i = args.iter().position(|a| a == flag)?;
+        args.get(i + 1)?.parse().ok()
+    };
+    let mut params = portloc::engine::fit::FitParams::default();
+    if let Some(f) = value_of("--footprint") {
+        params.footprint_sigma_fraction = f;
+    }
+    let flag_values: Vec<usize> = ["--svg", "--footprint"]
+        .iter()
+        .filter_map(|f| args.iter().position(|a| a == f).map(|i| i + 1))
+        .collect();
+    let nums: Vec<u64> = args
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !flag_values.contains(i))
+        .filter_map(|(_, a)| a.parse().ok())
+        .collect();
     let first = nums.first().copied().unwrap_or(0);
     let count = nums.get(1).copied().unwrap_or(300);
-    let records = study::run(first..first + count);
+    let records = study::run_with(first..first + count, &params);
     print!("{}", study::report(&records));
     if let Some(path) = svg_out {
         let all: Vec<&study::Record> = records.iter().collect();

@@ -3,6 +3,7 @@
 //! Pure and deterministic per seed; `tests/engine_calibration.rs` asserts
 //! on it and `examples/reliability.rs` draws its diagram.
 
+use super::fit::FitParams;
 use super::metrics as figures;
 use super::sim::Scene;
 use super::{locate, LocateConfig, LocateError, Reference};
@@ -52,12 +53,20 @@ pub fn envelope_config(nominal_radius_mm: f64, tolerance_mm: f64) -> LocateConfi
 /// Locates the envelope scenes of `seeds` (one locate per scene; the
 /// confidence at the other tolerances is the same covariance's).
 pub fn run(seeds: Range<u64>) -> Vec<Record> {
+    run_with(seeds, &FitParams::default())
+}
+
+/// [`run`] with other fit parameters (for tuning them on other seeds).
+pub fn run_with(seeds: Range<u64>, params: &FitParams) -> Vec<Record> {
     seeds
         .map(|seed| {
             let e = Scene::envelope(seed);
             let scan = e.scene.render(seed);
             let truth = e.scene.truth().expect("envelope scenes have a port");
-            let cfg = envelope_config(e.nominal_radius_mm, TOLERANCES_MM[0]);
+            let cfg = LocateConfig {
+                fit: params.clone(),
+                ..envelope_config(e.nominal_radius_mm, TOLERANCES_MM[0])
+            };
             let mut nse = None;
             let outcome = match locate(&scan, &cfg) {
                 Ok(l) => {

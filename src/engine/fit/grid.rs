@@ -95,6 +95,12 @@ pub(super) struct Grid {
     pub(super) wall: Vec<f64>,
     /// per cell: a hole cell or next to one (samples there may be edge pixels)
     pub(super) near: Vec<bool>,
+    /// The range noise of one sample, estimated from the scan (mm): see
+    /// [`range_noise`].
+    pub(super) noise_mm: f64,
+    /// A return this much beyond the wall is far (mm): the configured jump,
+    /// or more where the scan's noise needs it.
+    pub(super) jump_mm: f64,
 }
 
 impl Grid {
@@ -107,6 +113,8 @@ impl Grid {
             holey: vec![0; n],
             wall: vec![f64::NAN; BINS],
             near: Vec::new(),
+            noise_mm: 0.0,
+            jump_mm: 0.0,
         }
     }
     #[inline]
@@ -240,6 +248,9 @@ pub(super) fn build_grid(
             }
         }
     }
+    // per cell: the sum and the count of the valid ranges
+    let mut sum = vec![0.0f64; rows.len() * BINS];
+    let mut n_valid = vec![0u32; rows.len() * BINS];
     for (r, (_, rots)) in rows.iter().enumerate() {
         let base = r * BINS;
         for &ri in rots {
@@ -250,16 +261,31 @@ pub(super) fn build_grid(
                 &mut g.total[base..base + BINS],
                 &mut g.min[base..base + BINS],
             );
+            let (sum, n_valid) = (&mut sum[base..base + BINS], &mut n_valid[base..base + BINS]);
             visit(ix, scan, ri, ranges(ri), |i, a| {
                 let b = sample_bin(a);
                 total[b] += 1;
                 let d = dist[i];
-                if valid(d, q, i) && d < min[b] {
-                    min[b] = d;
+                if valid(d, q, i) {
+                    sum[b] += d;
+                    n_valid[b] += 1;
+                    if d < min[b] {
+                        min[b] = d;
+                    }
                 }
             });
         }
     }
+    g.noise_mm = range_noise(&sum, &n_valid, rows.len());
+    // The wall per bin is the median of its lowest cluster of cell minima,
+    // up to about 1.2 sigma below the wall for five returns a cell; a return
+    // is far when it lies beyond that by 3 sigma more, and never nearer
+    // than the configured jump. At the A1's noise near the paper rig's range
+    // (sigma about 1.7 mm) that is the configured 12 mm; at 900 mm and 2.5
+    // times the noise (sigma about 9 mm) it is 38 mm, or every cell of the
+    // wall would look holed.
+    let jump = jump.max(NOISE_JUMP_SIGMAS * g.noise_mm);
+    g.jump_mm = jump;
     g.find_walls(jump);
     for (r, (_, rots)) in rows.iter().enumerate() {
         let base = r * BINS;
@@ -281,6 +307,36 @@ pub(super) fn build_grid(
     }
     g.find_near();
     g
+}
+
+/// A return is far beyond the wall at this many sigmas of range noise.
+pub(super) const NOISE_JUMP_SIGMAS: f64 = 4.2;
+
+/// The range noise of one sample (mm), from the scan itself: the
+/// differences of the mean cell ranges of consecutive layers in each bin (a
+/// vertical wall's range does not change with height), each scaled to one
+/// sample's, then 1.4826 × their median absolute value. The port's edges
+/// and what lies behind it are a minority of the pairs; 0 without pairs.
+pub(super) fn range_noise(sum: &[f64], n_valid: &[u32], rows: usize) -> f64 {
+    let mut z: Vec<f64> = Vec::new();
+    for r in 0..rows.saturating_sub(1) {
+        let (a, b) = (r * BINS, (r + 1) * BINS);
+        for k in 0..BINS {
+            let (na, nb) = (n_valid[a + k], n_valid[b + k]);
+            if na == 0 || nb == 0 {
+                continue;
+            }
+            let (na, nb) = (f64::from(na), f64::from(nb));
+            let d = sum[a + k] / na - sum[b + k] / nb;
+            z.push(d.abs() / (1.0 / na + 1.0 / nb).sqrt());
+        }
+    }
+    if z.is_empty() {
+        return 0.0;
+    }
+    let k = z.len() / 2;
+    let (_, m, _) = z.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    1.4826 * *m
 }
 
 /// Every rotation's samples in angle order, so that a window of angles is
@@ -527,6 +583,32 @@ mod tests {
         }
         assert!(!inside(8.0) && !inside(350.0));
         assert_eq!(Intervals::new(100.0, 179.5).iv[0].0, f64::NEG_INFINITY);
+    }
+
+    #[test]
+    fn range_noise_is_one_samples_sigma() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let g = Normal::new(0.0, 4.0).unwrap();
+        let rows = 30;
+        let (mut sum, mut n) = (vec![0.0; rows * BINS], vec![0u32; rows * BINS]);
+        // a wall at 500 mm, one to three returns a cell, sigma 4 mm
+        for i in 0..rows * BINS {
+            n[i] = 1 + (i % 3) as u32;
+            for _ in 0..n[i] {
+                sum[i] += 500.0 + g.sample(&mut rng);
+            }
+        }
+        // a port's far cells do not count: 8 rows of 10 bins 80 mm behind
+        for r in 10..18 {
+            for b in 170..180 {
+                sum[r * BINS + b] += 80.0 * f64::from(n[r * BINS + b]);
+            }
+        }
+        let s = range_noise(&sum, &n, rows);
+        assert!((s - 4.0).abs() < 0.2, "{s}");
+        assert_eq!(range_noise(&sum, &n, 1), 0.0);
     }
 
     #[test]

@@ -35,7 +35,7 @@ use super::{LocateConfig, LocateError, Location, NotFound};
 use candidates::{components, merge_stacked, screen, Component, Reasons};
 use grid::{build_grid, gather, Grid, Intervals, Samples, Span};
 use nalgebra::Vector3;
-use wall::{fit_reference, fit_wall, Wall};
+use wall::{fit_reference, fit_wall, Plane, Wall};
 
 /// Tunables of the fit method, with explicit tolerances.
 #[derive(Debug, Clone, PartialEq)]
@@ -127,14 +127,15 @@ fn analyse(
     grid: &Grid,
     comp: &Component,
     cfg: &LocateConfig,
-    reference: Option<(Wall, f64, f64)>,
+    reference: Option<&(Wall, f64, f64, Plane)>,
 ) -> Result<Found, NotFound> {
     let p = &cfg.fit;
     let (scan, rows) = (sm.scan, sm.rows);
     let ext = (2.5 * comp.half_span_deg).max(comp.half_span_deg + 8.0);
     let all_rows = (0, rows.len() - 1);
     let near = gather(sm, all_rows, comp.center_deg, ext);
-    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg)
+    let shared = reference.map(|r| &r.3);
+    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg, shared)
         .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
     let wall = Wall::from_fit(&first);
     if wall.sigma > 15.0 {
@@ -161,7 +162,7 @@ fn analyse(
 
     // Yaw: from the reference plane when given.
     let (yaw_deg, yaw_var, ref_beta, ref_sigma) = match reference {
-        Some((rw, beta, ideal)) => {
+        Some(&(rw, beta, ideal, _)) => {
             let yaw = corrected_yaw(scan.sensor.direction, scan.sensor.yaw_deg, beta, ideal);
             (
                 yaw,
@@ -228,8 +229,8 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let reference = match &cfg.reference {
         Some(r) => {
             let full = full_grid.as_ref().unwrap_or(&grid);
-            let (w, beta) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
-            Some((w, beta, r.ideal_deg))
+            let (w, beta, plane) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
+            Some((w, beta, r.ideal_deg, plane))
         }
         None => None,
     };
@@ -239,7 +240,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let n_cands = cands.len();
     let mut found: Vec<Found> = Vec::new();
     for c in &cands {
-        match analyse(&mut sm, &grid, &c.comp, cfg, reference) {
+        match analyse(&mut sm, &grid, &c.comp, cfg, reference.as_ref()) {
             Ok(f) => found.push(f),
             Err(r) => reason.note(r),
         }

@@ -115,20 +115,55 @@ pub(super) fn wall_points(
     out
 }
 
+/// A plane already fitted wide (the reference's): its fit, and the angles
+/// its trace covers (`center_deg ± reach_deg`).
+#[derive(Debug, Clone)]
+pub(super) struct Plane {
+    pub(super) fit: LineFit,
+    pub(super) center_deg: f64,
+    pub(super) reach_deg: f64,
+}
+
+impl Plane {
+    /// Is `narrow` (a fit around an angle inside the trace) a stretch of
+    /// this plane: its normal and offset within 3 sigma of both fits'?
+    pub(super) fn holds(&self, narrow: &LineFit, at_deg: f64) -> bool {
+        let (a, b) = (self.fit.line, narrow.line);
+        let flip = if a.nx * b.nx + a.ny * b.ny < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        let dang = (a.nx * b.ny - a.ny * b.nx).abs();
+        let dc = (a.c - flip * b.c).abs();
+        wrap180(at_deg - self.center_deg).abs() <= self.reach_deg
+            && dang <= 3.0 * (self.fit.var_angle + narrow.var_angle).sqrt()
+            && dc <= 3.0 * (self.fit.var_c + narrow.var_c).sqrt()
+    }
+}
+
 /// Robust wall fit in a window, then grown along the same plane up to
 /// `grow_deg` either side: the longer the trace, the better its direction.
+/// When the window's fit is a stretch of a plane already fitted wide
+/// (`shared`: on the paper's rig the port's wall is the reference plane),
+/// that fit is the wall: growing again would fit the same plane from
+/// nearly the same samples.
 pub(super) fn fit_wall(
     sm: &mut Samples,
     grid: &Grid,
     center_deg: f64,
     half_deg: f64,
     grow_deg: f64,
+    shared: Option<&Plane>,
 ) -> Option<LineFit> {
     let cfg = RobustLineConfig::default();
     let pts = wall_points(sm, grid, center_deg, half_deg);
     let first = robust_line(&pts, &cfg)?;
     if grow_deg <= half_deg {
         return Some(first);
+    }
+    if let Some(plane) = shared.filter(|p| p.holds(&first, center_deg)) {
+        return Some(plane.fit.clone());
     }
     let band = (4.0 * first.sigma).max(4.0);
     let mut wide = wall_points(sm, grid, center_deg, grow_deg);
@@ -143,12 +178,12 @@ pub(super) fn fit_reference(
     r: &Reference,
     grid: &Grid,
     grow_deg: f64,
-) -> Result<(Wall, f64), LocateError> {
+) -> Result<(Wall, f64, Plane), LocateError> {
     let scan = sm.scan;
     let (lo, hi) = r.window_deg;
     let center = (lo + hi) / 2.0;
     let half = (hi - lo) / 2.0;
-    let fit = fit_wall(sm, grid, center, half, grow_deg).ok_or_else(|| {
+    let fit = fit_wall(sm, grid, center, half, grow_deg, None).ok_or_else(|| {
         LocateError::ReferenceNotFound("too few returns in the reference window".into())
     })?;
     let wall = Wall::from_fit(&fit);
@@ -166,7 +201,12 @@ pub(super) fn fit_reference(
         )));
     }
     let beta = center + wrap180(beta - center);
-    Ok((wall, beta))
+    let plane = Plane {
+        fit,
+        center_deg: center,
+        reach_deg: grow_deg.max(half),
+    };
+    Ok((wall, beta, plane))
 }
 
 /// Is the hole framed by wall on both sides: at least 20 wall samples
@@ -228,6 +268,34 @@ mod tests {
         });
         assert!((from_fit.dist - 300.0).abs() < 1e-12);
         assert!((from_fit.foot_angle + std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_stretch_of_a_plane_is_held_by_it() {
+        use super::super::super::geom::Line;
+        let fit = |nx: f64, ny: f64, c: f64, var_c: f64| LineFit {
+            line: Line { nx, ny, c },
+            sigma: 1.0,
+            var_angle: 1e-8,
+            var_c,
+            cov_angle_c: 0.0,
+            inliers: 100,
+            iterations: 3,
+            converged: true,
+        };
+        let plane = Plane {
+            fit: fit(0.0, 1.0, -300.0, 1e-4),
+            center_deg: 180.0,
+            reach_deg: 50.0,
+        };
+        // the same plane, either orientation of its normal
+        assert!(plane.holds(&fit(0.0, 1.0, -300.02, 1e-3), 182.0));
+        assert!(plane.holds(&fit(0.0, -1.0, 300.02, 1e-3), 182.0));
+        // 2 mm nearer, or tilted by 0.01 rad, or outside the trace: another
+        let t = 0.01f64;
+        assert!(!plane.holds(&fit(0.0, 1.0, -298.0, 1e-3), 182.0));
+        assert!(!plane.holds(&fit(t.sin(), t.cos(), -300.0, 1e-3), 182.0));
+        assert!(!plane.holds(&fit(0.0, 1.0, -300.0, 1e-3), 240.0));
     }
 
     #[test]
