@@ -1,8 +1,9 @@
 //! The envelope study and its reliability diagram.
 //!
 //! `cargo run --example reliability -- [FIRST_SEED] [COUNT] [--svg docs/reliability.svg]`
-//! locates COUNT envelope scenes (default: seeds 0..300, the asserted study
-//! of tests/engine_calibration.rs), prints the tables per range band, and
+//! locates COUNT envelope scenes (default: seeds 10000..15000, the asserted
+//! study of tests/engine_calibration.rs; about 80 s in release), prints the
+//! tables per range band, and
 //! with `--svg` draws confidence against hit rate per bin, with the counts,
 //! for the tolerances 0.5, 1 and 2 mm.
 
@@ -103,8 +104,8 @@ fn main() {
         .filter(|(i, _)| !flag_values.contains(i))
         .filter_map(|(_, a)| a.parse().ok())
         .collect();
-    let first = nums.first().copied().unwrap_or(0);
-    let count = nums.get(1).copied().unwrap_or(300);
+    let first = nums.first().copied().unwrap_or(10_000);
+    let count = nums.get(1).copied().unwrap_or(5000);
     let records = study::run_with(first..first + count, &params);
     print!("{}", study::report(&records));
     if let Some(path) = svg_out {

@@ -3,8 +3,8 @@
 //! bin. Tolerances near the uncertainty make the bins informative.
 //!
 //! Two studies: the paper's rig with its variations (below), and the whole
-//! operating envelope of issue 11 (`envelope_study`, seeds 0..300; the
-//! edge model was tuned on seeds 1000..1150, never on these).
+//! operating envelope of issue 11 (`envelope_study`, seeds 10_000..15_000;
+//! the edge model was tuned on seeds 1000..4000, never on these).
 
 use portloc::engine::sim::{PaperPosition, Scene};
 use portloc::engine::study::{self, BANDS_MM};
@@ -116,33 +116,75 @@ fn confidence_matches_the_hit_rate() {
     assert!(worst <= 0.12, "a bin is off by {worst}");
 }
 
-/// The operating envelope (issue 11): 300 scenes, range 250-900 mm, radius
-/// 10-35 mm, 1-5 rotations, 2-4 mm layers, 0.5-2.5 x the A1's noise, 30-90 %
-/// of the mixed pixels dropped, with or without a surface behind, yaw error
-/// up to ±5°, the port ±30 mm off the window's centre, tilt and offset drawn
-/// from the declared sigmas; tolerances 0.5, 1 and 2 mm.
+/// The operating envelope (issue 11): range 250-900 mm, radius 10-35 mm,
+/// 1-5 rotations, 2-4 mm layers, 0.5-2.5 x the A1's noise, 30-90 % of the
+/// mixed pixels dropped, with or without a surface behind, yaw error up to
+/// ±5°, the port ±30 mm off the window's centre, tilt and offset drawn from
+/// the declared sigmas; tolerances 0.5, 1 and 2 mm.
+///
+/// Seeds 10_000..15_000, never used for tuning (the edge model was tuned on
+/// seeds 1000..4000). 5000 scenes, so that every range band holds 700 or
+/// more: with 200 a band's ECE over 5 bins is itself ±0.02 from the draw
+/// (seeds 0..1200 and 10_000..12_000 gave up to 0.057 and 0.068 for the
+/// same model).
 #[test]
 fn envelope_study() {
-    let records = study::run(0..300);
+    const FIRST: u64 = 10_000;
+    const SCENES: u64 = 5000;
+    // the scenes are independent: split them over the machine's cores
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
+    let chunk = SCENES.div_ceil(threads);
+    let records: Vec<study::Record> = std::thread::scope(|sc| {
+        let parts: Vec<_> = (0..threads)
+            .map(|k| {
+                let lo = FIRST + k * chunk;
+                let hi = (lo + chunk).min(FIRST + SCENES);
+                sc.spawn(move || study::run(lo..hi))
+            })
+            .collect();
+        parts.into_iter().flat_map(|p| p.join().unwrap()).collect()
+    });
     println!("{}", study::report(&records));
     let all: Vec<&study::Record> = records.iter().collect();
     let s = study::summary(&all);
-    // confident answers are right: at most 5 % of confidence >= 0.9 miss at
-    // 1 and 2 mm (at 0.5 mm the study has too few such answers to say:
-    // 2 of 18 missed when this was written, see the README)
-    for (t, &(n, missed)) in s.confident.iter().enumerate().skip(1) {
+    assert_eq!(s.n, SCENES as usize);
+    // a port wholly inside the scanned heights, 6 mm of wall above and
+    // below, is found: at most 2 % refused
+    assert!(
+        s.refused as f64 <= 0.02 * s.n as f64,
+        "{} of {} refused",
+        s.refused,
+        s.n
+    );
+    // calibrated overall, in every range band and at every tolerance:
+    // ECE over 5 bins <= 0.05
+    let mut groups: Vec<(String, Vec<&study::Record>)> = BANDS_MM
+        .iter()
+        .map(|&(lo, hi)| {
+            let band: Vec<&study::Record> = records
+                .iter()
+                .filter(|r| r.range_mm >= lo && r.range_mm < hi)
+                .collect();
+            (format!("{lo}-{hi} mm"), band)
+        })
+        .collect();
+    groups.push(("all".into(), all.clone()));
+    for (name, band) in &groups {
+        assert!(band.len() >= 500, "{name}: {} scenes", band.len());
+        let b = study::summary(band);
+        for (t, (_, ece)) in b.reliability.iter().enumerate() {
+            assert!(
+                *ece <= 0.05,
+                "{name}, tolerance {} mm: ECE {ece:.3}",
+                study::TOLERANCES_MM[t]
+            );
+        }
+    }
+    // confident answers are right: at most 5 % of confidence >= 0.9 miss
+    for (t, &(n, missed)) in s.confident.iter().enumerate() {
         assert!(
             missed as f64 <= 0.05 * n as f64,
-            "tolerance {}: {missed} of {n} confident answers missed",
-            study::TOLERANCES_MM[t]
-        );
-    }
-    // calibrated at every tolerance: ECE over 5 bins <= 0.05
-    for t in [0, 1, 2] {
-        let ece = s.reliability[t].1;
-        assert!(
-            ece <= 0.05,
-            "tolerance {} mm: ECE {ece:.3}",
+            "tolerance {} mm: {missed} of {n} confident answers missed",
             study::TOLERANCES_MM[t]
         );
     }
@@ -156,14 +198,4 @@ fn envelope_study() {
         far.len()
     );
     assert!(far_median <= 1.0, "{far_median}");
-    // every band is represented
-    for (lo, hi) in BANDS_MM {
-        assert!(
-            records
-                .iter()
-                .filter(|r| r.range_mm >= lo && r.range_mm < hi)
-                .count()
-                >= 30
-        );
-    }
 }

@@ -152,7 +152,9 @@ pub(super) fn edge_points(
             .filter(|x| x.1 == Class::Hole && (x.0 - s_center).abs() <= s_half)
             .map(|x| x.0)
             .collect();
-        if holes.len() < 2 || (walls_in_core > 4 * holes.len()) {
+        // One hole sample is enough for a layer's edges: at 800 mm a small
+        // port spans about one beam step of a single rotation.
+        if holes.is_empty() || (walls_in_core > 4 * holes.len()) {
             edges.push(RowEdges {
                 z,
                 left: None,

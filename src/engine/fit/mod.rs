@@ -67,9 +67,9 @@ pub struct FitParams {
     /// wall and in height, so its sigma grows with range.
     pub beam_divergence_deg: f64,
     /// The edge's placement error as a fraction of the half footprint
-    /// (uniform over it would be 1/sqrt 3 = 0.58): 0.35 keeps the paper
-    /// rig's study and the envelope's calibrated (tests/engine_calibration.rs;
-    /// the envelope's held-out seeds 1000..1150 alone preferred 0.45).
+    /// (uniform over it would be 1/sqrt 3 = 0.58): 0.28 was chosen on the
+    /// envelope's tuning seeds 1000..4000 (0.25-0.30 all keep every range
+    /// band's ECE near 0.05 there; the asserted study's seeds never tuned it).
     pub footprint_sigma_fraction: f64,
 }
 
@@ -89,7 +89,7 @@ impl Default for FitParams {
             layer_z_sigma_mm: 0.15,
             wall_grow_deg: 50.0,
             beam_divergence_deg: 0.5,
-            footprint_sigma_fraction: 0.35,
+            footprint_sigma_fraction: 0.28,
         }
     }
 }
