@@ -37,6 +37,23 @@ fn bench(c: &mut Criterion) {
     g.bench_function("engine_fit", |b| {
         b.iter(|| engine::locate(black_box(&scan), &cfg).unwrap())
     });
+    // the baseline in the same run: both wall planes fitted wide, as before
+    // the port wall took the reference plane's fit (issue 11's <= 1 ms is
+    // measured as engine_fit against this: 1.48 ms before)
+    let mut unshared = cfg.clone();
+    unshared.fit.share_reference_plane = false;
+    let (a, b) = (
+        engine::locate(&scan, &cfg).unwrap(),
+        engine::locate(&scan, &unshared).unwrap(),
+    );
+    let moved = (0..3)
+        .map(|i| (a.center_mm[i] - b.center_mm[i]).abs())
+        .fold(0.0, f64::max);
+    println!("engine_fit vs engine_fit_unshared: the centre moves by {moved:.2e} mm");
+    assert!(moved <= 1e-3, "{moved}");
+    g.bench_function("engine_fit_unshared", |b| {
+        b.iter(|| engine::locate(black_box(&scan), &unshared).unwrap())
+    });
     cfg.method = Method::Paper;
     g.bench_function("engine_paper", |b| {
         b.iter(|| engine::locate(black_box(&scan), &cfg).unwrap())

@@ -33,6 +33,8 @@ pub struct Record {
     pub outcome: Result<(f64, [f64; 3]), String>,
     /// Each world axis's squared error over its variance (1 when honest).
     pub normalised_sq_error: Option<[f64; 3]>,
+    /// The answer's own probability of an error above 5 mm.
+    pub p_beyond_5mm: Option<f64>,
 }
 
 /// The request a client sends for an envelope scene: the paper rig's
@@ -68,6 +70,7 @@ pub fn run_with(seeds: Range<u64>, params: &FitParams) -> Vec<Record> {
                 ..envelope_config(e.nominal_radius_mm, TOLERANCES_MM[0])
             };
             let mut nse = None;
+            let mut beyond = None;
             let outcome = match locate(&scan, &cfg) {
                 Ok(l) => {
                     nse = Some([0, 1, 2].map(|i| {
@@ -79,6 +82,7 @@ pub fn run_with(seeds: Range<u64>, params: &FitParams) -> Vec<Record> {
                         .sqrt();
                     let conf =
                         TOLERANCES_MM.map(|t| super::prob::prob_within_ball(&l.covariance, t));
+                    beyond = Some(1.0 - super::prob::prob_within_ball(&l.covariance, 5.0));
                     Ok((err, conf))
                 }
                 Err(LocateError::PortNotFound(why)) => Err(why.to_string()),
@@ -91,6 +95,7 @@ pub fn run_with(seeds: Range<u64>, params: &FitParams) -> Vec<Record> {
                 rotations: e.scene.rotations_per_layer,
                 outcome,
                 normalised_sq_error: nse,
+                p_beyond_5mm: beyond,
             }
         })
         .collect()
@@ -118,6 +123,9 @@ pub struct Summary {
     pub confident: Vec<(usize, usize)>,
     /// Answers with confidence >= 0.5 at 2 mm whose error exceeds 5 mm.
     pub confident_far_misses: usize,
+    /// How many of those the answers' own covariances expect, and the
+    /// binomial sigma of that count.
+    pub confident_far_expected: (f64, f64),
 }
 
 pub fn summary(records: &[&Record]) -> Summary {
@@ -148,6 +156,17 @@ pub fn summary(records: &[&Record]) -> Summary {
             .filter_map(|r| r.outcome.as_ref().ok())
             .filter(|(e, c)| c[2] >= 0.5 && *e > 5.0)
             .count(),
+        confident_far_expected: {
+            let p: Vec<f64> = records
+                .iter()
+                .filter(|r| r.outcome.as_ref().is_ok_and(|(_, c)| c[2] >= 0.5))
+                .filter_map(|r| r.p_beyond_5mm)
+                .collect();
+            (
+                p.iter().sum(),
+                p.iter().map(|q| q * (1.0 - q)).sum::<f64>().sqrt(),
+            )
+        },
     }
 }
 
@@ -219,6 +238,15 @@ pub fn report(records: &[Record]) -> String {
         }
     }
     for r in records {
+        if let Ok((e, c)) = &r.outcome {
+            if *e > 5.0 {
+                let _ = writeln!(
+                    out,
+                    "error above 5 mm: seed {} (range {:.0} mm, radius {:.1} mm, {} rotations): {e:.2} mm, confidence {:.3} at 2 mm",
+                    r.seed, r.range_mm, r.radius_mm, r.rotations, c[2]
+                );
+            }
+        }
         if let Err(why) = &r.outcome {
             let _ = writeln!(
                 out,

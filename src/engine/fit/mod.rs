@@ -71,6 +71,11 @@ pub struct FitParams {
     /// envelope's tuning seeds 1000..4000 (0.25-0.30 all keep every range
     /// band's ECE near 0.05 there; the asserted study's seeds never tuned it).
     pub footprint_sigma_fraction: f64,
+    /// A port wall that is a stretch of the reference plane takes the
+    /// reference's wide fit instead of growing its own (the paper's rig:
+    /// one plane, fitted once). `false` fits both, as before this was added
+    /// (benches/engine.rs compares the two).
+    pub share_reference_plane: bool,
 }
 
 impl Default for FitParams {
@@ -90,6 +95,7 @@ impl Default for FitParams {
             wall_grow_deg: 50.0,
             beam_divergence_deg: 0.5,
             footprint_sigma_fraction: 0.28,
+            share_reference_plane: true,
         }
     }
 }
@@ -134,7 +140,7 @@ fn analyse(
     let ext = (2.5 * comp.half_span_deg).max(comp.half_span_deg + 8.0);
     let all_rows = (0, rows.len() - 1);
     let near = gather(sm, all_rows, comp.center_deg, ext);
-    let shared = reference.map(|r| &r.3);
+    let shared = reference.filter(|_| p.share_reference_plane).map(|r| &r.3);
     let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg, shared)
         .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
     let wall = Wall::from_fit(&first);

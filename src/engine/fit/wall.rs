@@ -158,6 +158,15 @@ pub(super) fn fit_wall(
 ) -> Option<LineFit> {
     let cfg = RobustLineConfig::default();
     let pts = wall_points(sm, grid, center_deg, half_deg);
+    // The common case first: the window's samples, iterated from the shared
+    // plane (a few passes, no search for a start), mostly lie on it.
+    if let Some(plane) = shared.filter(|_| grow_deg > half_deg) {
+        let on_plane = robust_line_from(&pts, plane.fit.line, plane.fit.sigma, &cfg);
+        if on_plane.is_some_and(|f| 10 * f.inliers >= 7 * pts.len() && plane.holds(&f, center_deg))
+        {
+            return Some(plane.fit.clone());
+        }
+    }
     let first = robust_line(&pts, &cfg)?;
     if grow_deg <= half_deg {
         return Some(first);
