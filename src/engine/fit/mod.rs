@@ -35,7 +35,7 @@ use super::{LocateConfig, LocateError, Location, NotFound};
 use candidates::{components, merge_stacked, screen, Component, Reasons};
 use grid::{build_grid, gather, Grid, Intervals, Samples, Span};
 use nalgebra::Vector3;
-use wall::{fit_reference, fit_wall, Wall};
+use wall::{fit_reference, fit_wall, Plane, Wall};
 
 /// Tunables of the fit method, with explicit tolerances.
 #[derive(Debug, Clone, PartialEq)]
@@ -67,10 +67,15 @@ pub struct FitParams {
     /// wall and in height, so its sigma grows with range.
     pub beam_divergence_deg: f64,
     /// The edge's placement error as a fraction of the half footprint
-    /// (uniform over it would be 1/sqrt 3 = 0.58): 0.35 keeps the paper
-    /// rig's study and the envelope's calibrated (tests/engine_calibration.rs;
-    /// the envelope's held-out seeds 1000..1150 alone preferred 0.45).
+    /// (uniform over it would be 1/sqrt 3 = 0.58): 0.28 was chosen on the
+    /// envelope's tuning seeds 1000..4000 (0.25-0.30 all keep every range
+    /// band's ECE near 0.05 there; the asserted study's seeds never tuned it).
     pub footprint_sigma_fraction: f64,
+    /// A port wall that is a stretch of the reference plane takes the
+    /// reference's wide fit instead of growing its own (the paper's rig:
+    /// one plane, fitted once). `false` fits both, as before this was added
+    /// (benches/engine.rs compares the two).
+    pub share_reference_plane: bool,
 }
 
 impl Default for FitParams {
@@ -89,7 +94,8 @@ impl Default for FitParams {
             layer_z_sigma_mm: 0.15,
             wall_grow_deg: 50.0,
             beam_divergence_deg: 0.5,
-            footprint_sigma_fraction: 0.35,
+            footprint_sigma_fraction: 0.28,
+            share_reference_plane: true,
         }
     }
 }
@@ -127,14 +133,15 @@ fn analyse(
     grid: &Grid,
     comp: &Component,
     cfg: &LocateConfig,
-    reference: Option<(Wall, f64, f64)>,
+    reference: Option<&(Wall, f64, f64, Plane)>,
 ) -> Result<Found, NotFound> {
     let p = &cfg.fit;
     let (scan, rows) = (sm.scan, sm.rows);
     let ext = (2.5 * comp.half_span_deg).max(comp.half_span_deg + 8.0);
     let all_rows = (0, rows.len() - 1);
     let near = gather(sm, all_rows, comp.center_deg, ext);
-    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg)
+    let shared = reference.filter(|_| p.share_reference_plane).map(|r| &r.3);
+    let first = fit_wall(sm, grid, comp.center_deg, ext, p.wall_grow_deg, shared)
         .ok_or(NotFound::NotAPort("no wall around the hole".into()))?;
     let wall = Wall::from_fit(&first);
     if wall.sigma > 15.0 {
@@ -161,7 +168,7 @@ fn analyse(
 
     // Yaw: from the reference plane when given.
     let (yaw_deg, yaw_var, ref_beta, ref_sigma) = match reference {
-        Some((rw, beta, ideal)) => {
+        Some(&(rw, beta, ideal, _)) => {
             let yaw = corrected_yaw(scan.sensor.direction, scan.sensor.yaw_deg, beta, ideal);
             (
                 yaw,
@@ -228,8 +235,8 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let reference = match &cfg.reference {
         Some(r) => {
             let full = full_grid.as_ref().unwrap_or(&grid);
-            let (w, beta) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
-            Some((w, beta, r.ideal_deg))
+            let (w, beta, plane) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
+            Some((w, beta, r.ideal_deg, plane))
         }
         None => None,
     };
@@ -239,7 +246,7 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let n_cands = cands.len();
     let mut found: Vec<Found> = Vec::new();
     for c in &cands {
-        match analyse(&mut sm, &grid, &c.comp, cfg, reference) {
+        match analyse(&mut sm, &grid, &c.comp, cfg, reference.as_ref()) {
             Ok(f) => found.push(f),
             Err(r) => reason.note(r),
         }
