@@ -101,6 +101,9 @@ pub(super) struct Grid {
     /// A return this much beyond the wall is far (mm): the configured jump,
     /// or more where the scan's noise needs it.
     pub(super) jump_mm: f64,
+    /// per cell: the sum and the count of the valid ranges
+    pub(super) sum: Vec<f64>,
+    pub(super) n_valid: Vec<u32>,
 }
 
 impl Grid {
@@ -115,6 +118,8 @@ impl Grid {
             near: Vec::new(),
             noise_mm: 0.0,
             jump_mm: 0.0,
+            sum: vec![0.0; n],
+            n_valid: vec![0; n],
         }
     }
     #[inline]
@@ -210,7 +215,51 @@ pub(super) fn build_grid(
     span: Span,
     jump: f64,
 ) -> Grid {
+    build_grid_within(scan, rows, ix, span, jump, None)
+}
+
+/// [`build_grid`] of a `Span::Window`, taking the cells of its whole bins
+/// from `within`, a grid of the same scan whose span holds them: only the
+/// samples of the window's partial end bins are visited again (and every
+/// sample of the window, for the far counts, if the noise gives another
+/// threshold). The grid is the one `build_grid` builds, bit for bit.
+pub(super) fn build_grid_within(
+    scan: &Scan,
+    rows: &[(f64, Vec<usize>)],
+    ix: &AngleIndex,
+    span: Span,
+    jump: f64,
+    within: Option<&Grid>,
+) -> Grid {
     let mut g = Grid::new(rows.len());
+    // the whole bins [b0, b1) a `within` grid gives
+    let whole = match (span, within) {
+        (Span::Window(lo, hi), Some(_)) if lo > 0.0 && hi < 360.0 && lo.ceil() < hi.floor() => {
+            Some((lo, hi, lo.ceil() as usize, hi.floor() as usize))
+        }
+        _ => None,
+    };
+    let partial = |ri: usize| -> [(usize, usize); 2] {
+        let ang = ix.angles(scan, ri);
+        let Some((lo, hi, b0, b1)) = whole else {
+            return [(0, 0), (0, 0)];
+        };
+        let (c0, c1) = (b0 as f64, b1 as f64);
+        let p0 = partition_near(ang, lo, |a| a < lo);
+        let p1 = partition_near(ang, c0, |a| a < c0).max(p0);
+        let p2 = partition_near(ang, c1, |a| a < c1).max(p1);
+        let p3 = partition_near(ang, hi, |a| a <= hi).max(p2);
+        [(p0, p1), (p2, p3)]
+    };
+    if let (Some((_, _, b0, b1)), Some(w)) = (whole, within) {
+        for r in 0..rows.len() {
+            let c = r * BINS;
+            g.min[c + b0..c + b1].copy_from_slice(&w.min[c + b0..c + b1]);
+            g.total[c + b0..c + b1].copy_from_slice(&w.total[c + b0..c + b1]);
+            g.sum[c + b0..c + b1].copy_from_slice(&w.sum[c + b0..c + b1]);
+            g.n_valid[c + b0..c + b1].copy_from_slice(&w.n_valid[c + b0..c + b1]);
+        }
+    }
     let ranges = |ri: usize| -> [(usize, usize); 2] {
         let ang = ix.angles(scan, ri);
         match span {
@@ -248,9 +297,14 @@ pub(super) fn build_grid(
             }
         }
     }
-    // per cell: the sum and the count of the valid ranges
-    let mut sum = vec![0.0f64; rows.len() * BINS];
-    let mut n_valid = vec![0u32; rows.len() * BINS];
+    let first_pass = |ri: usize| {
+        if whole.is_some() {
+            partial(ri)
+        } else {
+            ranges(ri)
+        }
+    };
+    let (mut sum, mut n_valid) = (std::mem::take(&mut g.sum), std::mem::take(&mut g.n_valid));
     for (r, (_, rots)) in rows.iter().enumerate() {
         let base = r * BINS;
         for &ri in rots {
@@ -262,7 +316,7 @@ pub(super) fn build_grid(
                 &mut g.min[base..base + BINS],
             );
             let (sum, n_valid) = (&mut sum[base..base + BINS], &mut n_valid[base..base + BINS]);
-            visit(ix, scan, ri, ranges(ri), |i, a| {
+            visit(ix, scan, ri, first_pass(ri), |i, a| {
                 let b = sample_bin(a);
                 total[b] += 1;
                 let d = dist[i];
@@ -277,6 +331,7 @@ pub(super) fn build_grid(
         }
     }
     g.noise_mm = range_noise(&sum, &n_valid, rows.len());
+    (g.sum, g.n_valid) = (sum, n_valid);
     // The wall per bin is the median of its lowest cluster of cell minima,
     // up to about 1.2 sigma below the wall for five returns a cell; a return
     // is far when it lies beyond that by 3 sigma more, and never nearer
@@ -287,6 +342,19 @@ pub(super) fn build_grid(
     let jump = jump.max(NOISE_JUMP_SIGMAS * g.noise_mm);
     g.jump_mm = jump;
     g.find_walls(jump);
+    // the far counts of the whole bins are `within`'s when its threshold is
+    // this one (its walls are: a bin's wall is its column's)
+    let reuse = match (whole, within) {
+        (Some((_, _, b0, b1)), Some(w)) if w.jump_mm == jump => {
+            for r in 0..rows.len() {
+                let c = r * BINS;
+                g.holey[c + b0..c + b1].copy_from_slice(&w.holey[c + b0..c + b1]);
+            }
+            true
+        }
+        _ => false,
+    };
+    let second_pass = |ri: usize| if reuse { partial(ri) } else { ranges(ri) };
     for (r, (_, rots)) in rows.iter().enumerate() {
         let base = r * BINS;
         for &ri in rots {
@@ -294,7 +362,7 @@ pub(super) fn build_grid(
             let q = rot.quality.as_deref();
             let dist = &rot.distance_mm[..];
             let (wall, holey) = (&g.wall[..], &mut g.holey[base..base + BINS]);
-            visit(ix, scan, ri, ranges(ri), |i, a| {
+            visit(ix, scan, ri, second_pass(ri), |i, a| {
                 let b = sample_bin(a);
                 let w = wall[b];
                 // far: no return, or a return behind the wall
@@ -686,6 +754,34 @@ mod tests {
         // a window leaves the rest of the circle out
         let g = build_grid(&scan, &rows, &ix, Span::Window(150.0, 200.0), 12.0);
         assert!(g.wall[10].is_nan() && g.total[g.idx(0, 10)] == 0);
+    }
+
+    #[test]
+    fn a_window_within_a_wider_grid_is_the_same_grid() {
+        let (scan, rows) = holed_scan();
+        let ix = AngleIndex::new(&scan);
+        let wide = build_grid(
+            &scan,
+            &rows,
+            &ix,
+            Span::Around(Intervals::new(175.0, 40.0)),
+            12.0,
+        );
+        for (lo, hi) in [(150.0, 200.0), (150.5, 199.75), (170.25, 173.5)] {
+            let direct = build_grid(&scan, &rows, &ix, Span::Window(lo, hi), 12.0);
+            let taken =
+                build_grid_within(&scan, &rows, &ix, Span::Window(lo, hi), 12.0, Some(&wide));
+            assert_eq!(direct.min, taken.min);
+            assert_eq!((&direct.total, &direct.holey), (&taken.total, &taken.holey));
+            assert_eq!((&direct.sum, &direct.n_valid), (&taken.sum, &taken.n_valid));
+            assert_eq!(direct.near, taken.near);
+            let same_wall = direct
+                .wall
+                .iter()
+                .zip(&taken.wall)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same_wall && direct.jump_mm == taken.jump_mm);
+        }
     }
 
     #[test]

@@ -31,9 +31,10 @@ mod wall;
 use super::geom::FitPoint;
 use super::scan::{group_by_height, Scan};
 use super::transform::corrected_yaw;
+use super::transform::wrap180;
 use super::{LocateConfig, LocateError, Location, NotFound};
 use candidates::{components, merge_stacked, screen, Component, Reasons};
-use grid::{build_grid, gather, Grid, Intervals, Samples, Span};
+use grid::{build_grid, build_grid_within, gather, Grid, Intervals, Samples, Span};
 use nalgebra::Vector3;
 use wall::{fit_reference, fit_wall, Plane, Wall};
 
@@ -220,18 +221,28 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
     let window_span = cfg
         .window_deg
         .map_or(Span::All, |(lo, hi)| Span::Window(lo, hi));
-    let grid = build_grid(scan, &rows, &sm.index, window_span, p.hole_jump_mm);
     // The reference plane may lie outside the port window: its fit looks at
     // a grid of all samples, needed only around the reference window.
     let full_grid = match (&cfg.reference, cfg.window_deg) {
         (Some(r), Some(_)) => {
             let (lo, hi) = r.window_deg;
-            let reach = ((hi - lo) / 2.0).max(p.wall_grow_deg);
-            let span = Span::Around(Intervals::new((lo + hi) / 2.0, reach + 3.0));
-            Some(build_grid(scan, &rows, &sm.index, span, p.hole_jump_mm))
+            let reach = ((hi - lo) / 2.0).max(p.wall_grow_deg) + 3.0;
+            let center = (lo + hi) / 2.0;
+            let span = Span::Around(Intervals::new(center, reach));
+            let g = build_grid(scan, &rows, &sm.index, span, p.hole_jump_mm);
+            Some((g, center, reach))
         }
         _ => None,
     };
+    // The port window's grid; where the reference's grid holds the window
+    // (the paper's rig), its cells are taken from there.
+    let within = full_grid.as_ref().and_then(|(g, center, reach)| {
+        let (lo, hi) = cfg.window_deg?;
+        let (a, b) = (wrap180(lo - center), wrap180(hi - center));
+        (a.abs() <= *reach && b.abs() <= *reach && a <= b).then_some(g)
+    });
+    let grid = build_grid_within(scan, &rows, &sm.index, window_span, p.hole_jump_mm, within);
+    let full_grid = full_grid.map(|(g, _, _)| g);
     let reference = match &cfg.reference {
         Some(r) => {
             let full = full_grid.as_ref().unwrap_or(&grid);
