@@ -348,15 +348,29 @@ mod tests {
         let c = load(None, &o("127.0.0.1:5020", None)).unwrap();
         assert_eq!(c.modbus.addr.unwrap().port(), 5020);
         assert!(c.modbus.allow_hosts.is_empty());
-        let e = load(None, &o("0.0.0.0:5020", None)).unwrap_err().to_string();
+        let e = load(None, &o("0.0.0.0:5020", None))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("--modbus-allow-hosts"), "{e}");
-        let c = load(None, &o("0.0.0.0:5020", Some(vec!["10.1.2.0/24", " 192.168.0.7"]))).unwrap();
+        let c = load(
+            None,
+            &o("0.0.0.0:5020", Some(vec!["10.1.2.0/24", " 192.168.0.7"])),
+        )
+        .unwrap();
         assert_eq!(c.modbus.allow_hosts.len(), 2);
-        assert!(c.modbus.allow_hosts[1].contains(&"192.168.0.7".parse::<std::net::IpAddr>().unwrap()));
-        let e = load(None, &o("0.0.0.0:5020", Some(vec!["plc.local"]))).unwrap_err().to_string();
+        assert!(
+            c.modbus.allow_hosts[1].contains(&"192.168.0.7".parse::<std::net::IpAddr>().unwrap())
+        );
+        let e = load(None, &o("0.0.0.0:5020", Some(vec!["plc.local"])))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("plc.local"), "{e}");
         assert!(load(None, &o("nowhere", None)).is_err());
-        assert!(load(None, &Overrides::default()).unwrap().modbus.addr.is_none());
+        assert!(load(None, &Overrides::default())
+            .unwrap()
+            .modbus
+            .addr
+            .is_none());
     }
 
     #[test]
