@@ -74,10 +74,20 @@ async fn post(app: &TestApp, path: &str, body: &Value) -> (u16, Value) {
 
 /// Polls a calibration until it is no longer queued or running.
 async fn poll_calibration(app: &TestApp, location: &str) -> Value {
+    poll_calibration_at(&app.client, &app.base, location).await
+}
+
+/// [`poll_calibration`] against any server (`base`: `http://host:port`).
+async fn poll_calibration_at(client: &reqwest::Client, base: &str, location: &str) -> Value {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     loop {
-        let (code, v) = get(app, location).await;
-        assert_eq!(code, 200, "{v}");
+        let r = client
+            .get(format!("{base}{location}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let v: Value = r.json().await.unwrap();
         if !["queued", "running"].contains(&v["status"].as_str().unwrap_or("")) {
             return v;
         }
@@ -685,23 +695,7 @@ async fn a_restart_keeps_bays_and_calibrations() {
         .as_str()
         .unwrap()
         .to_string();
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-    let cal = loop {
-        let v: Value = client
-            .get(format!("{base}{location}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if !["queued", "running"].contains(&v["status"].as_str().unwrap()) {
-            break v;
-        }
-        assert!(std::time::Instant::now() < deadline, "{v}");
-        // the poll interval, not a wait for a result
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    };
+    let cal = poll_calibration_at(&client, &base, &location).await;
     assert_eq!(cal["status"], "succeeded", "{cal}");
     let before: Value = client
         .get(format!("{base}/v1/bays/kept"))

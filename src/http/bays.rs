@@ -219,7 +219,7 @@ async fn fetch_calibration(
     st: &AppState,
     bay_id: &str,
     cal_id: &str,
-) -> Result<(ResolvedBay, CalibrationOut), ProblemResponse> {
+) -> Result<(ResolvedBay, crate::storage::JobRecord, CalibrationOut), ProblemResponse> {
     let bay = fetch_bay(st, bay_id, Some("bay_id")).await?;
     let Some(job) = st
         .storage
@@ -234,7 +234,7 @@ async fn fetch_calibration(
         )));
     };
     let out = calibration_out(&job, Some(&bay))?;
-    Ok((bay, out))
+    Ok((bay, job, out))
 }
 
 /// A calibration: its correction, sigmas, residuals and positions.
@@ -249,7 +249,7 @@ pub async fn get_calibration(
     State(st): State<AppState>,
     ProblemPath((bay_id, cal_id)): ProblemPath<(String, String)>,
 ) -> Res {
-    let (_, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
+    let (_, _, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
     Ok(Json(out).into_response())
 }
 
@@ -267,7 +267,7 @@ pub async fn apply_calibration(
     State(st): State<AppState>,
     ProblemPath((bay_id, cal_id)): ProblemPath<(String, String)>,
 ) -> Res {
-    let (bay, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
+    let (bay, job, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
     if out.status != CalibrationStatusDto::Succeeded {
         let why = out
             .error
@@ -289,14 +289,9 @@ pub async fn apply_calibration(
             ),
         )));
     }
-    let job = st
-        .storage
-        .get_bay_calibration(&bay_id, &cal_id)
-        .await
-        .map_err(sp)?;
     let doc = job
+        .result
         .as_ref()
-        .and_then(|j| j.result.as_ref())
         .and_then(|r| r.get("calibration"))
         .and_then(|c| serde_json::from_value::<CalibrationOutcome>(c.clone()).ok())
         .and_then(|o| o.applied(&cal_id, out.sensor_revision))
@@ -336,7 +331,7 @@ pub async fn calibration_plot(
     State(st): State<AppState>,
     ProblemPath((bay_id, cal_id)): ProblemPath<(String, String)>,
 ) -> Res {
-    let (_, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
+    let (_, _, out) = fetch_calibration(&st, &bay_id, &cal_id).await?;
     Ok((
         [
             (header::CONTENT_TYPE, "image/svg+xml"),

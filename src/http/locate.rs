@@ -264,26 +264,21 @@ async fn run(
         let mut req: LocateRequest = api::decode(format, &bytes)?;
         let decode_us = t.elapsed().as_micros() as u64;
         api::check_source_parts(req.scan.is_some(), req.capture_id.is_some())?;
-        if req.bay.is_some() || req.scan.is_none() {
-            // a bay or a stored capture must be read first
-            return Ok::<_, Problem>(Stage::Deferred { req, permit });
-        }
-        let scan = req
-            .scan
-            .take()
-            .map(|s| s.into_scan(None, "/scan"))
-            .transpose()?;
-        let out = match &scan {
-            Some(scan) => api::locate(scan, &req.options(), limits).map(|mut r| {
-                r.diagnostics.decode_us = Some(decode_us);
-                r
-            }),
-            None => unreachable_source(),
+        let dto = match req.scan.take() {
+            Some(dto) if req.bay.is_none() => dto,
+            scan => {
+                // a bay or a stored capture must be read first
+                req.scan = scan;
+                return Ok::<_, Problem>(Stage::Deferred { req, permit });
+            }
         };
+        let scan = dto.into_scan(None, "/scan")?;
+        let out = api::locate(&scan, &req.options(), limits).map(|mut r| {
+            r.diagnostics.decode_us = Some(decode_us);
+            r
+        });
         // the inline scan for the record, encoded here under the slot
-        let kept = scan
-            .filter(|_| keep_scan)
-            .map(|s| crate::storage::EncodedScan::encode(&s));
+        let kept = keep_scan.then(|| crate::storage::EncodedScan::encode(&scan));
         Ok(Stage::Done {
             req,
             out,
@@ -413,13 +408,4 @@ enum Stage {
         req: LocateRequest,
         permit: tokio::sync::OwnedSemaphorePermit,
     },
-}
-
-/// `check_source_parts` has made sure there is a scan here.
-fn unreachable_source() -> Result<LocateResponse, Problem> {
-    Err(Problem::at(
-        Kind::ValidationFailed,
-        "/scan",
-        "give a scan or a capture_id",
-    ))
 }
