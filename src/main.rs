@@ -116,10 +116,11 @@ enum Cmd {
     /// Make a new API key and the key-file line to add.
     ///
     /// Scopes: `read` may GET and HEAD every route (captures, jobs, results,
-    /// plots, info, metrics, docs); `write` may also POST and DELETE
-    /// (locate, store and append captures, submit and cancel jobs).
+    /// plots, info, metrics, docs); `write` may also POST, PUT and DELETE
+    /// (locate, store and append captures, submit and cancel jobs, bays and
+    /// their calibrations).
     Keygen {
-        /// The key's scope: read (GET, HEAD) or write (also POST, DELETE).
+        /// The key's scope: read (GET, HEAD) or write (also POST, PUT, DELETE).
         #[arg(long, default_value = "read", value_parser = ["read", "write"])]
         scope: String,
         /// One word naming the key's holder (e.g. gateway), kept in the key file.

@@ -69,7 +69,7 @@ pub struct SceneOptions {
     /// Counter-clockwise scanner (ROS convention).
     #[arg(long)]
     pub ccw: bool,
-    /// The tilt sigma the request declares (degrees; default: none, the service's 0.02).
+    /// The tilt sigma the request declares (degrees; default: none, the service's 0.2).
     #[arg(long)]
     pub tilt_sigma_deg: Option<f64>,
 }
