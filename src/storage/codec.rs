@@ -99,12 +99,21 @@ impl EncodedScan {
 
     /// Encodes `scan` in the form of `version` (1 or 2: what this build reads).
     fn encode_as(scan: &Scan, version: u8) -> EncodedScan {
-        let payload = payload(scan, version >= 2);
-        let frame = compress(&payload);
+        // the payload is built in this thread's buffer, kept between calls
+        // (a fresh megabyte each time cost its page faults)
+        let (payload_len, frame) = PAYLOAD.with_borrow_mut(|payload| {
+            payload.clear();
+            fill_payload(payload, scan, version >= 2);
+            let frame = compress(payload);
+            if payload.capacity() > KEPT_PAYLOAD {
+                *payload = Vec::new();
+            }
+            (payload.len(), frame)
+        });
         let mut bytes = Vec::with_capacity(HEADER_LEN + frame.len());
         bytes.extend_from_slice(MAGIC);
         bytes.extend_from_slice(&[version, 0, 0, 0, 0, 0, 0, 0]);
-        bytes.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&(payload_len as u32).to_le_bytes());
         bytes.extend_from_slice(&frame);
         let crc = checksum(&bytes);
         bytes[8..12].copy_from_slice(&crc.to_le_bytes());
@@ -194,19 +203,38 @@ fn checksum(bytes: &[u8]) -> u32 {
     h.finalize()
 }
 
-fn compress(payload: &[u8]) -> Vec<u8> {
-    let mut c = zstd::bulk::Compressor::new(LEVEL).expect("zstd accepts its own level");
-    c.include_checksum(true)
-        .expect("zstd takes the checksum flag");
-    c.compress(payload)
-        .expect("zstd compresses into a buffer of its bound")
+thread_local! {
+    /// This thread's payload buffer ([`EncodedScan::encode`]).
+    static PAYLOAD: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// This thread's zstd context: made once, not for every frame (a new
+    /// context allocated and cleared its tables each time).
+    static COMPRESSOR: std::cell::RefCell<Option<zstd::bulk::Compressor<'static>>> =
+        const { std::cell::RefCell::new(None) };
 }
 
-/// The payload; `zeros_apart` (version 2) for the distances and qualities
-/// of version 2, else those of version 1.
-fn payload(scan: &Scan, zeros_apart: bool) -> Vec<u8> {
+/// The largest payload buffer a thread keeps between scans (a larger one,
+/// from an unusually large scan, is given back).
+const KEPT_PAYLOAD: usize = 8 << 20;
+
+/// A zstd frame of `payload` at [`LEVEL`], with its content checksum.
+fn compress(payload: &[u8]) -> Vec<u8> {
+    COMPRESSOR.with_borrow_mut(|c| {
+        let c = c.get_or_insert_with(|| {
+            let mut c = zstd::bulk::Compressor::new(LEVEL).expect("zstd accepts its own level");
+            c.include_checksum(true)
+                .expect("zstd takes the checksum flag");
+            c
+        });
+        c.compress(payload)
+            .expect("zstd compresses into a buffer of its bound")
+    })
+}
+
+/// Appends the payload to `out`; `zeros_apart` (version 2) for the
+/// distances and qualities of version 2, else those of version 1.
+fn fill_payload(out: &mut Vec<u8>, scan: &Scan, zeros_apart: bool) {
     let samples = scan.sample_count();
-    let mut out = Vec::with_capacity(64 + scan.rotations.len() * 22 + samples * 18);
+    out.reserve(64 + scan.rotations.len() * 22 + samples * 18);
     let s = &scan.sensor;
     for v in [s.x_mm, s.y_mm, s.yaw_deg] {
         out.extend_from_slice(&v.to_bits().to_le_bytes());
@@ -247,11 +275,11 @@ fn payload(scan: &Scan, zeros_apart: bool) -> Vec<u8> {
                 .map(|c| c.0.len())
                 .sum()
         };
-        let mut on = Planes::<4>::new(&mut out, count(true));
+        let mut on = Planes::<4>::new(out, count(true));
         for &(values, g) in column.iter().filter(|c| c.1 != NO_GRID) {
             on.extend(on_grid(values, g, zeros_apart));
         }
-        let mut off = Planes::<8>::new(&mut out, count(false));
+        let mut off = Planes::<8>::new(out, count(false));
         for &(values, _) in column.iter().filter(|c| c.1 == NO_GRID) {
             off.extend(bit_deltas(values));
         }
@@ -262,7 +290,7 @@ fn payload(scan: &Scan, zeros_apart: bool) -> Vec<u8> {
         .filter_map(|r| Some((r.quality.as_deref()?, &r.distance_mm[..])))
         .collect();
     let n = with_quality.iter().map(|(q, _)| q.len()).sum();
-    let mut qualities = Planes::<2>::new(&mut out, n);
+    let mut qualities = Planes::<2>::new(out, n);
     for &pass in quality_passes(zeros_apart) {
         for &(q, d) in &with_quality {
             let taken = q.iter().enumerate();
@@ -271,7 +299,6 @@ fn payload(scan: &Scan, zeros_apart: bool) -> Vec<u8> {
             qualities.extend(taken.map(|(_, q)| q.to_le_bytes()));
         }
     }
-    out
 }
 
 /// The order of the qualities: version 1 in sample order (`None`), version
@@ -290,30 +317,32 @@ fn has_return(distances: &[f64], i: usize) -> bool {
 }
 
 /// The coarsest grid 2^-s every value of `values` lies on, exactly and as
-/// an i32 multiple (a negative zero, a NaN or an infinity lies on none).
+/// an i32 multiple (a negative zero, a subnormal, a NaN or an infinity lies
+/// on none). One pass without an early exit, so that it runs branch-free.
 fn grid(values: &[f64]) -> u8 {
-    let mut s = 0u8;
+    let mut need_max = 0i32;
+    let mut off = false;
+    // the largest magnitude, as bits: for finite values their order is the
+    // order of the magnitudes (the rest are off the grid anyway)
+    let mut abs_max = 0u64;
     for &v in values {
-        if v == 0.0 && v.is_sign_positive() {
-            continue;
-        }
-        if !v.is_normal() {
-            return NO_GRID;
-        }
         let bits = v.to_bits();
-        let exp = ((bits >> 52) & 0x7ff) as i32 - 1075; // v = m * 2^exp, m the 53-bit significand
+        let field = ((bits >> 52) & 0x7ff) as i32;
+        let zero = bits == 0;
+        off |= !zero && (field == 0 || field == 0x7ff);
+        // v = m * 2^(field - 1075), m the 53-bit significand; its lowest
+        // set bit is at 2^(field - 1075 + tz(m))
         let m = (bits & ((1 << 52) - 1)) | (1 << 52);
-        let need = -(exp + m.trailing_zeros() as i32);
-        if need > i32::from(MAX_GRID) {
-            return NO_GRID;
-        }
-        s = s.max(need.max(0) as u8);
+        let need = 1075 - field - m.trailing_zeros() as i32;
+        need_max = need_max.max(if zero { 0 } else { need });
+        abs_max = abs_max.max(bits & !(1 << 63));
     }
-    let fits = values
-        .iter()
-        .all(|&v| (v * f64::from(1u32 << s)).abs() < MAX_MULTIPLE);
-    if fits {
-        s
+    if off || need_max > i32::from(MAX_GRID) {
+        return NO_GRID;
+    }
+    // scaling by a power of two is exact: the largest multiple decides
+    if f64::from_bits(abs_max) * f64::from(1u32 << need_max) < MAX_MULTIPLE {
+        need_max as u8
     } else {
         NO_GRID
     }
@@ -348,8 +377,7 @@ fn bit_deltas(values: &[f64]) -> impl Iterator<Item = [u8; 8]> + '_ {
 
 /// `n` values of `W` bytes each, appended to a buffer byte plane by byte plane.
 struct Planes<'a, const W: usize> {
-    planes: &'a mut [u8],
-    n: usize,
+    planes: [&'a mut [u8]; W],
     next: usize,
 }
 
@@ -358,18 +386,20 @@ impl<'a, const W: usize> Planes<'a, W> {
     fn new(out: &'a mut Vec<u8>, n: usize) -> Self {
         let start = out.len();
         out.resize(start + n * W, 0);
-        Planes {
-            planes: &mut out[start..],
-            n,
-            next: 0,
-        }
+        let mut rest = &mut out[start..];
+        let planes = std::array::from_fn(|_| {
+            let (plane, tail) = std::mem::take(&mut rest).split_at_mut(n);
+            rest = tail;
+            plane
+        });
+        Planes { planes, next: 0 }
     }
 
     /// The next values, each split across the planes.
     fn extend(&mut self, values: impl Iterator<Item = [u8; W]>) {
         for bytes in values {
-            for (b, byte) in bytes.into_iter().enumerate() {
-                self.planes[b * self.n + self.next] = byte;
+            for (plane, byte) in self.planes.iter_mut().zip(bytes) {
+                plane[self.next] = byte;
             }
             self.next += 1;
         }
