@@ -12,9 +12,12 @@
 //!   (SQLite: one writer connection and read-only readers; PostgreSQL: one
 //!   pool, twice), `clock` and `results_fsync`;
 //! - `BACKEND` (its name) and `GET_KEY` (PostgreSQL reads the key `FOR UPDATE`);
-//! - `RELAXED_COMMIT`: the statements that turn off, then restore, waiting
-//!   for the disk on the writer connection, around a result's INSERT
-//!   (`synchronous` / `synchronous_commit`);
+//! - `RELAXED_INSERTS`: a result's INSERT and a job position's, each as one
+//!   statement that commits without waiting for the disk and leaves the
+//!   connection as it was (SQLite: `synchronous` set and restored around it
+//!   in one query string; PostgreSQL: `synchronous_commit` set for that
+//!   statement's transaction), and `RESTORE_COMMIT`, what restores the
+//!   connection when such a statement fails part-way (SQLite only);
 //! - `BEGIN_WRITE`: how a transaction that may write begins (SQLite takes
 //!   the write lock up front with `BEGIN IMMEDIATE`);
 //! - `SERIALISE`: what makes a transaction run one at a time with every
@@ -116,25 +119,32 @@ macro_rules! storage_body {
                 Ok(statement.execute(&self.writer).await?.rows_affected())
             }
 
-            /// Runs a result's INSERT; rows written. Unless results wait for
-            /// the disk, only this commit skips it (see StorageOptions): the
-            /// writer connection is held for the three statements, and never
-            /// handed back less durable than it came.
-            async fn write_result(&self, insert: Statement) -> Result<u64> {
-                if self.results_fsync {
-                    return self.write(insert).await;
-                }
-                let [relax, restore] = Self::RELAXED_COMMIT;
+            /// Runs a result's INSERT (`RECORD_POSITION` when a job's lease
+            /// token is given, else `INSERT_RESULT`); rows written. Unless
+            /// results wait for the disk, it is sent in the backend's relaxed
+            /// form (`RELAXED_INSERTS`): one statement, one trip, that skips
+            /// waiting for the disk for this commit only and leaves the writer
+            /// as durable as it came (see StorageOptions). A relaxed form that
+            /// fails part-way is followed by `RESTORE_COMMIT`; a connection it
+            /// cannot restore is closed, never handed back less durable.
+            async fn write_result(&self, r: &ResultInsert, lease_token: Option<&str>) -> Result<u64> {
+                let [insert, record] = if self.results_fsync {
+                    [sql::INSERT_RESULT, sql::RECORD_POSITION]
+                } else {
+                    Self::RELAXED_INSERTS
+                };
+                let statement = match lease_token {
+                    Some(token) => Self::bind_result(record, r).bind(token),
+                    None => Self::bind_result(insert, r),
+                };
                 let mut conn = self.writer.acquire().await?;
-                sqlx::query(relax).execute(&mut *conn).await?;
-                let done = insert.execute(&mut *conn).await;
-                let restored = sqlx::query(restore).execute(&mut *conn).await;
-                if restored.is_err() {
-                    conn.close_on_drop();
+                let done = statement.execute(&mut *conn).await;
+                if let (Err(_), Some(restore), false) = (&done, Self::RESTORE_COMMIT, self.results_fsync) {
+                    if sqlx::query(restore).execute(&mut *conn).await.is_err() {
+                        conn.close_on_drop();
+                    }
                 }
-                let done = done?;
-                restored?;
-                Ok(done.rows_affected())
+                Ok(done?.rows_affected())
             }
 
             /// `statement` (`INSERT_RESULT` or `RECORD_POSITION`) with a result's columns bound.
@@ -421,8 +431,7 @@ macro_rules! storage_body {
                     ));
                 }
                 let r = prepare_result(result, self.now_us())?;
-                self.write_result(Self::bind_result(sql::INSERT_RESULT, &r))
-                    .await?;
+                self.write_result(&r, None).await?;
                 Ok(r.meta)
             }
 
@@ -437,8 +446,7 @@ macro_rules! storage_body {
                     ));
                 }
                 let r = prepare_result(result, self.now_us())?;
-                let insert = Self::bind_result(sql::RECORD_POSITION, &r).bind(lease_token);
-                if self.write_result(insert).await? == 1 {
+                if self.write_result(&r, Some(lease_token)).await? == 1 {
                     return Ok(PositionRecord::Recorded(r.meta));
                 }
                 // read on the writer: the record that won is committed there

@@ -317,17 +317,6 @@ impl JobKind {
     }
 }
 
-/// A job's callback bookkeeping.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CallbackState {
-    pub url: Option<String>,
-    pub status: CallbackStatus,
-    pub attempts: u32,
-    pub last_error: Option<String>,
-    /// When the next delivery attempt is due (`None` until the job finished).
-    pub next_at: Option<OffsetDateTime>,
-}
-
 /// A job row.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobRecord {
@@ -359,6 +348,20 @@ pub struct JobRecord {
     pub cancel_requested: bool,
     pub idempotency_key: Option<String>,
     pub callback: CallbackState,
+}
+
+/// A job's callback bookkeeping.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CallbackState {
+    /// Where the job's outcome is POSTed (`None`: the job has no callback).
+    pub url: Option<String>,
+    pub status: CallbackStatus,
+    /// Delivery attempts made so far.
+    pub attempts: u32,
+    /// Why the last attempt failed (the receiver's status, or the transport error).
+    pub last_error: Option<String>,
+    /// When the next delivery attempt is due (`None` until the job finished).
+    pub next_at: Option<OffsetDateTime>,
 }
 
 /// An idempotency key of an enqueue, with the sha256 (hex) of the request body.
@@ -567,13 +570,18 @@ pub struct ResultMeta {
     pub id: String,
     #[serde(with = "time::serde::rfc3339")]
     pub created_at: OffsetDateTime,
+    /// `locate` (a direct locate), `plc` (from the Modbus face) or `job`.
     pub source: String,
+    /// A job's position: its job, its label and its index in the request.
     pub job_id: Option<String>,
     pub position_label: Option<String>,
     pub position_index: Option<u32>,
+    /// The stored capture the scan came from, if it was not inline.
     pub capture_id: Option<String>,
+    /// `found`, `not_found` or `error`.
     pub outcome: String,
     pub confidence: Option<f64>,
+    /// The engine's time and the whole locate's, microseconds.
     pub engine_us: Option<u64>,
     pub total_us: Option<u64>,
 }
@@ -1104,8 +1112,27 @@ pub(crate) fn idempotency_retention(asked: Duration) -> Duration {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// A result of `source` to record, as the storage tests write it.
+    pub(crate) fn a_result(source: &str) -> NewResult {
+        let job = source == "job";
+        NewResult {
+            source: source.into(),
+            job_id: job.then(|| "job_1".into()),
+            position_label: job.then(|| "front".into()),
+            position_index: job.then_some(0),
+            capture_id: None,
+            request: serde_json::json!({"method": "fit"}),
+            scan: None,
+            outcome: "found".into(),
+            response: serde_json::json!({"radius_mm": 25.0}),
+            confidence: Some(0.5),
+            engine_us: Some(7),
+            total_us: Some(9),
+        }
+    }
 
     #[test]
     fn cursor_round_trip_and_rejects_garbage() {
@@ -1171,20 +1198,7 @@ mod tests {
 
     #[test]
     fn results_are_checked_before_they_are_written() {
-        let ok = NewResult {
-            source: "job".into(),
-            job_id: Some("job_1".into()),
-            position_label: Some("front".into()),
-            position_index: Some(0),
-            capture_id: None,
-            request: serde_json::json!({"method": "fit"}),
-            scan: None,
-            outcome: "found".into(),
-            response: serde_json::json!({"radius_mm": 25.0}),
-            confidence: Some(0.5),
-            engine_us: Some(7),
-            total_us: Some(9),
-        };
+        let ok = a_result("job");
         let r = prepare_result(ok.clone(), 1_767_225_600_000_001).unwrap();
         assert!(r.meta.id.starts_with("res_") && r.meta.id.len() == 36);
         assert_eq!(to_us(r.meta.created_at), 1_767_225_600_000_001);

@@ -85,9 +85,13 @@ impl PgStorage {
     const BACKEND: &'static str = "postgres";
     const GET_KEY: &'static str = GET_KEY_FOR_UPDATE;
     /// Not waiting for the WAL flush: a crash of the server can lose the
-    /// last such commits, never corrupt anything.
-    const RELAXED_COMMIT: [&'static str; 2] =
-        ["SET synchronous_commit = off", "RESET synchronous_commit"];
+    /// last such commits, never corrupt anything. The setting is the
+    /// statement's transaction's own: nothing to restore.
+    const RELAXED_INSERTS: [&'static str; 2] = [
+        sql::PG_INSERT_RESULT_RELAXED,
+        sql::PG_RECORD_POSITION_RELAXED,
+    ];
+    const RESTORE_COMMIT: Option<&'static str> = None;
 
     const BEGIN_WRITE: &'static str = "BEGIN";
     /// Under the queue's advisory lock, held until the transaction ends.
@@ -115,3 +119,64 @@ impl PgStorage {
 }
 
 storage_body!(PgStorage, sqlx::postgres::PgRow, Postgres);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sqlx::AssertSqlSafe;
+
+    /// The relaxed INSERT sets `synchronous_commit` for its own transaction
+    /// only: inside a transaction it reads `off` after the INSERT, and the
+    /// session reads `on` again once that transaction ends.
+    #[tokio::test]
+    async fn a_relaxed_result_commits_relaxed_and_leaves_the_session_durable() {
+        let url = std::env::var("PORTLOC_TEST_DATABASE_URL")
+            .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
+        let base: PgConnectOptions = url.parse().unwrap();
+        let admin = PgPoolOptions::new()
+            .max_connections(1)
+            .connect_with(base.clone())
+            .await
+            .unwrap_or_else(|e| panic!("PostgreSQL at {url}: {e}"));
+        let schema = format!("t_{}", hex::encode(rand::random::<[u8; 8]>()));
+        sqlx::query(AssertSqlSafe(format!("CREATE SCHEMA {schema}")))
+            .execute(&admin)
+            .await
+            .unwrap();
+        let s = PgStorage::connect_with(
+            base.options([("search_path", schema.as_str())]),
+            StorageOptions {
+                max_connections: 1,
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+        let new = crate::storage::tests::a_result("locate");
+        let r = prepare_result(new.clone(), 1_767_225_600_000_000).unwrap();
+        let mut tx = s.writer.begin().await.unwrap();
+        let show = "SHOW synchronous_commit";
+        let before: String = sqlx::query_scalar(show).fetch_one(&mut *tx).await.unwrap();
+        assert_eq!(before, "on");
+        let [insert, _] = PgStorage::RELAXED_INSERTS;
+        let done = PgStorage::bind_result(insert, &r)
+            .execute(&mut *tx)
+            .await
+            .unwrap();
+        assert_eq!(done.rows_affected(), 1);
+        let during: String = sqlx::query_scalar(show).fetch_one(&mut *tx).await.unwrap();
+        assert_eq!(during, "off");
+        tx.rollback().await.unwrap();
+        let after: String = sqlx::query_scalar(show).fetch_one(&s.writer).await.unwrap();
+        assert_eq!(after, "on");
+        // and through the storage: recorded, the session still durable
+        let meta = s.put_result(new).await.unwrap();
+        assert!(s.get_result(&meta.id).await.unwrap().is_some());
+        let after: String = sqlx::query_scalar(show).fetch_one(&s.writer).await.unwrap();
+        assert_eq!(after, "on");
+        sqlx::query(AssertSqlSafe(format!("DROP SCHEMA {schema} CASCADE")))
+            .execute(&admin)
+            .await
+            .unwrap();
+    }
+}

@@ -154,24 +154,58 @@ pub(crate) const DELETE_CAPTURE: &str = "DELETE FROM captures WHERE id = $1";
 /// `$1` id, `$2` created, `$3` source, `$4` job id, `$5` position label, `$6` capture id,
 /// `$7` outcome, `$8` confidence, `$9` engine µs, `$10` total µs, `$11` request,
 /// `$12` scan, `$13` response (compressed: `response_zstd`, the text column
-/// left empty), `$14` position index.
-pub(crate) const INSERT_RESULT: &str = concat!(
-    "INSERT INTO results (",
-    result_columns!(),
-    ", request, scan, response, response_zstd) \
-     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, '', $13)"
-);
-/// A job's position, as [`INSERT_RESULT`], only while the lease token `$15`
+/// left empty), `$14` position index; `$relax` a `FROM` clause (PostgreSQL's
+/// relaxed form) or nothing.
+macro_rules! insert_result {
+    (PG_RELAX) => {
+        insert_result!(" FROM (SELECT set_config('synchronous_commit', 'off', true)) AS relax")
+    };
+    ($($relax:literal)?) => {
+        concat!(
+            "INSERT INTO results (",
+            result_columns!(),
+            ", request, scan, response, response_zstd) \
+             SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, '', $13"
+            $(, $relax)?
+        )
+    };
+}
+/// A job's position, as [`insert_result!`], only while the lease token `$15`
 /// holds the running job `$4`, and only if `($4, $14)` has no record yet
 /// (the unique index `results_job_position`).
-pub(crate) const RECORD_POSITION: &str = concat!(
-    "INSERT INTO results (",
-    result_columns!(),
-    ", request, scan, response, response_zstd) \
-     SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $14, $11, $12, '', $13 \
-     WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $4 AND lease_token = $15 AND status = 'running') \
-     ON CONFLICT (job_id, position_index) DO NOTHING"
-);
+macro_rules! record_position {
+    (PG_RELAX) => {
+        concat!(insert_result!(PG_RELAX), record_position!(@guard))
+    };
+    (@guard) => {
+        " WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $4 AND lease_token = $15 AND status = 'running') \
+         ON CONFLICT (job_id, position_index) DO NOTHING"
+    };
+    ($($relax:literal)?) => {
+        concat!(insert_result!($($relax)?), record_position!(@guard))
+    };
+}
+pub(crate) const INSERT_RESULT: &str = insert_result!();
+pub(crate) const RECORD_POSITION: &str = record_position!();
+
+/// The relaxed forms: one statement (one trip to the database) that commits
+/// without waiting for the disk and leaves the connection as durable as it
+/// came. PostgreSQL: `synchronous_commit` set for the statement's own
+/// transaction (`set_config(…, true)`, gone at its end).
+pub(crate) const PG_INSERT_RESULT_RELAXED: &str = insert_result!(PG_RELAX);
+pub(crate) const PG_RECORD_POSITION_RELAXED: &str = record_position!(PG_RELAX);
+/// SQLite: `synchronous = NORMAL` around the INSERT, in one query string
+/// (sqlx runs its statements in order on the one connection); a failed
+/// INSERT stops it before the restore, which is then run alone
+/// (`SQLITE_RESTORE_COMMIT`).
+macro_rules! sqlite_relaxed {
+    ($($insert:tt)*) => {
+        concat!("PRAGMA synchronous = NORMAL; ", $($insert)*, "; PRAGMA synchronous = FULL")
+    };
+}
+pub(crate) const SQLITE_INSERT_RESULT_RELAXED: &str = sqlite_relaxed!(insert_result!());
+pub(crate) const SQLITE_RECORD_POSITION_RELAXED: &str = sqlite_relaxed!(record_position!());
+pub(crate) const SQLITE_RESTORE_COMMIT: &str = "PRAGMA synchronous = FULL";
 /// `$1` job id, `$2` position index.
 pub(crate) const GET_POSITION: &str = concat!(
     select_results!(", response, response_zstd"),

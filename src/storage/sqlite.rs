@@ -100,8 +100,11 @@ impl SqliteStorage {
     const GET_KEY: &'static str = sql::GET_KEY;
     /// Committed without the fsync, in WAL mode: still safe from the
     /// process dying, not from the machine losing power.
-    const RELAXED_COMMIT: [&'static str; 2] =
-        ["PRAGMA synchronous = NORMAL", "PRAGMA synchronous = FULL"];
+    const RELAXED_INSERTS: [&'static str; 2] = [
+        sql::SQLITE_INSERT_RESULT_RELAXED,
+        sql::SQLITE_RECORD_POSITION_RELAXED,
+    ];
+    const RESTORE_COMMIT: Option<&'static str> = Some(sql::SQLITE_RESTORE_COMMIT);
 
     const BEGIN_WRITE: &'static str = "BEGIN IMMEDIATE";
     /// The write lock serialises with every writer, in any process.
@@ -166,3 +169,45 @@ impl SqliteStorage {
 }
 
 storage_body!(SqliteStorage, sqlx::sqlite::SqliteRow, Sqlite);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::storage::tests::a_result;
+
+    async fn writer_synchronous(s: &SqliteStorage) -> i64 {
+        sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(&s.writer)
+            .await
+            .unwrap()
+    }
+
+    /// The relaxed INSERT is one query string that turns `synchronous` down
+    /// and back up: the writer comes back at FULL (2) after it, and after
+    /// one whose INSERT fails part-way.
+    #[tokio::test]
+    async fn a_relaxed_result_leaves_the_writer_durable() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStorage::open(dir.path()).await.unwrap();
+        assert_eq!(writer_synchronous(&s).await, 2);
+        let meta = s.put_result(a_result("locate")).await.unwrap();
+        assert!(s.get_result(&meta.id).await.unwrap().is_some());
+        assert_eq!(writer_synchronous(&s).await, 2);
+        sqlx::query(
+            "CREATE TRIGGER refuse BEFORE INSERT ON results \
+             BEGIN SELECT RAISE(ABORT, 'refused by the test'); END",
+        )
+        .execute(&s.writer)
+        .await
+        .unwrap();
+        let err = s.put_result(a_result("locate")).await.unwrap_err();
+        assert!(err.to_string().contains("refused by the test"), "{err}");
+        assert_eq!(writer_synchronous(&s).await, 2);
+        sqlx::query("DROP TRIGGER refuse")
+            .execute(&s.writer)
+            .await
+            .unwrap();
+        s.put_result(a_result("locate")).await.unwrap();
+        assert_eq!(writer_synchronous(&s).await, 2);
+    }
+}
