@@ -220,8 +220,14 @@ async fn record_result(
         engine_us,
         total_us: Some(t0.elapsed().as_micros() as u64),
     };
-    let stored = match tokio::time::timeout(RECORD_BUDGET, state.storage.put_result(new)).await {
-        Ok(r) => r.map_err(|e| e.to_string()),
+    // its own task: a write that outlasts the budget is not cut off half-way
+    // (it still lands, and leaves the writer as it found it); only the
+    // answer stops waiting for it
+    let storage = state.storage.clone();
+    let write = tokio::spawn(async move { storage.put_result(new).await });
+    let stored = match tokio::time::timeout(RECORD_BUDGET, write).await {
+        Ok(Ok(r)) => r.map_err(|e| e.to_string()),
+        Ok(Err(e)) => Err(format!("the record task failed: {e}")),
         Err(_) => Err(format!("no answer within {} ms", RECORD_BUDGET.as_millis())),
     };
     stage_time("record", t_record);

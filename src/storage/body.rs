@@ -24,6 +24,8 @@
 //!   other such one, across processes (enqueue's depth bound, capture
 //!   deletion, pruning): nothing more on SQLite, whose write lock does it;
 //!   PostgreSQL's advisory lock;
+//! - `wrote_result(bytes)`: told after each result written (SQLite
+//!   checkpoints its WAL off the request path; nothing on PostgreSQL);
 //! - `claim_job()` and `hold_callbacks()`: taking work (`FOR UPDATE SKIP
 //!   LOCKED` on PostgreSQL, one `BEGIN IMMEDIATE` transaction on SQLite).
 
@@ -139,6 +141,9 @@ macro_rules! storage_body {
                 };
                 let mut conn = self.writer.acquire().await?;
                 let done = statement.execute(&mut *conn).await;
+                if done.is_ok() {
+                    self.wrote_result(r.scan.as_ref().map_or(0, Vec::len) + r.response.len());
+                }
                 if let (Err(_), Some(restore), false) = (&done, Self::RESTORE_COMMIT, self.results_fsync) {
                     if sqlx::query(restore).execute(&mut *conn).await.is_err() {
                         conn.close_on_drop();

@@ -93,6 +93,9 @@ impl PgStorage {
     ];
     const RESTORE_COMMIT: Option<&'static str> = None;
 
+    /// The server checkpoints its own WAL.
+    fn wrote_result(&self, _bytes: usize) {}
+
     const BEGIN_WRITE: &'static str = "BEGIN";
     /// Under the queue's advisory lock, held until the transaction ends.
     const SERIALISE: Option<&'static str> = Some(QUEUE_LOCK);

@@ -19,11 +19,17 @@ use std::path::{Path, PathBuf};
 
 const MIGRATIONS: &[(i64, &str, &str)] = embedded_migrations!("sqlite");
 
-/// Pages (4 KiB) written to the WAL before the writer checkpoints it into
-/// the database: about 1 MiB, eight locates with their inline scans.
-/// Checkpoints change nothing about durability (a commit is durable in the
-/// WAL); a smaller WAL costs one more database fsync per checkpoint.
-pub const WAL_CHECKPOINT_PAGES: u32 = 256;
+/// Bytes of results written between two checkpoints of the WAL into the
+/// database: about 1 MiB, ten locates with their inline scans. The
+/// checkpoint runs on a connection of its own, beside the writer (WAL lets
+/// it), so that no locate waits for it. Checkpoints change nothing about
+/// durability (a commit is durable in the WAL); a smaller WAL costs one more
+/// database fsync per checkpoint.
+pub const CHECKPOINT_BYTES: u64 = 1 << 20;
+/// Pages (4 KiB) in the WAL at which the writer itself checkpoints it: the
+/// bound when the background checkpoints fall behind, or when other writes
+/// than results fill it (SQLite's `wal_autocheckpoint`).
+pub const WAL_CHECKPOINT_PAGES: u32 = 1024;
 /// Bytes the WAL file is truncated to when it is reset after a checkpoint.
 pub const WAL_SIZE_LIMIT: u64 = 2 << 20;
 
@@ -35,6 +41,17 @@ pub struct SqliteStorage {
     clock: Arc<dyn Clock>,
     path: PathBuf,
     results_fsync: bool,
+    /// The background checkpoints (see [`CHECKPOINT_BYTES`]).
+    checkpoints: Arc<Checkpoints>,
+}
+
+/// The WAL's background checkpoints: a read-write connection of their own,
+/// the result bytes written since the last one, and whether one is running.
+#[derive(Debug)]
+struct Checkpoints {
+    pool: SqlitePool,
+    pending: std::sync::atomic::AtomicU64,
+    running: std::sync::atomic::AtomicBool,
 }
 
 impl SqliteStorage {
@@ -65,10 +82,11 @@ impl SqliteStorage {
                     .create_if_missing(true)
                     .journal_mode(SqliteJournalMode::Wal)
                     .synchronous(SqliteSynchronous::Full)
-                    // the WAL is checkpointed into the database every
-                    // WAL_CHECKPOINT_PAGES and cut back to WAL_SIZE_LIMIT once
-                    // reset: a bounded WAL beside the file, not one that keeps
-                    // the high-water mark of every burst
+                    // the WAL is checkpointed into the database in the
+                    // background every CHECKPOINT_BYTES of results, by the
+                    // writer at WAL_CHECKPOINT_PAGES, and cut back to
+                    // WAL_SIZE_LIMIT once reset: a bounded WAL beside the
+                    // file, not one that keeps the high-water mark of every burst
                     .pragma("wal_autocheckpoint", WAL_CHECKPOINT_PAGES.to_string())
                     .pragma("journal_size_limit", WAL_SIZE_LIMIT.to_string()),
             )
@@ -78,14 +96,25 @@ impl SqliteStorage {
             .max_connections(options.max_connections.max(1))
             .acquire_timeout(options.acquire_timeout)
             .test_before_acquire(false)
-            .connect_with(base.read_only(true))
+            .connect_with(base.clone().read_only(true))
             .await?;
+        let checkpoints = Arc::new(Checkpoints {
+            pool: SqlitePoolOptions::new()
+                .max_connections(1)
+                .min_connections(0)
+                .idle_timeout(Duration::from_secs(60))
+                .acquire_timeout(options.acquire_timeout)
+                .connect_lazy_with(base),
+            pending: 0.into(),
+            running: false.into(),
+        });
         Ok(SqliteStorage {
             writer,
             reader,
             clock: options.clock,
             path,
             results_fsync: options.results_fsync,
+            checkpoints,
         })
     }
 
@@ -105,6 +134,30 @@ impl SqliteStorage {
         sql::SQLITE_RECORD_POSITION_RELAXED,
     ];
     const RESTORE_COMMIT: Option<&'static str> = Some(sql::SQLITE_RESTORE_COMMIT);
+
+    /// Counts the bytes; past [`CHECKPOINT_BYTES`] starts a passive
+    /// checkpoint on its own connection and task, unless one is running.
+    /// A checkpoint that fails (the writer's own was running) is left to
+    /// the next.
+    fn wrote_result(&self, bytes: usize) {
+        use std::sync::atomic::Ordering;
+        let c = &self.checkpoints;
+        let pending = c.pending.fetch_add(bytes as u64, Ordering::Relaxed) + bytes as u64;
+        if pending < CHECKPOINT_BYTES || c.running.swap(true, Ordering::AcqRel) {
+            return;
+        }
+        c.pending.store(0, Ordering::Relaxed);
+        let c = self.checkpoints.clone();
+        tokio::spawn(async move {
+            let done = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+                .execute(&c.pool)
+                .await;
+            if let Err(e) = done {
+                tracing::debug!(error = %e, "a background WAL checkpoint failed");
+            }
+            c.running.store(false, Ordering::Release);
+        });
+    }
 
     const BEGIN_WRITE: &'static str = "BEGIN IMMEDIATE";
     /// The write lock serialises with every writer, in any process.
@@ -209,5 +262,37 @@ mod tests {
             .unwrap();
         s.put_result(a_result("locate")).await.unwrap();
         assert_eq!(writer_synchronous(&s).await, 2);
+    }
+
+    /// Results reach the database file by the background checkpoint: after
+    /// about 2 MiB of results (half what makes the writer checkpoint
+    /// itself), the file grows by at least the first CHECKPOINT_BYTES,
+    /// though no write waited for it.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn results_are_checkpointed_into_the_database_in_the_background() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStorage::open(dir.path()).await.unwrap();
+        let db_len = || std::fs::metadata(s.path()).unwrap().len();
+        let start = db_len();
+        // random bytes as hex: about half a byte per character after zstd
+        let blob: String = (0..32_768)
+            .map(|_| format!("{:04x}", rand::random::<u16>()))
+            .collect();
+        let mut written = 0;
+        while written < 2 * CHECKPOINT_BYTES as usize {
+            let mut r = a_result("locate");
+            r.response = serde_json::json!({ "blob": blob.clone() + &written.to_string() });
+            s.put_result(r).await.unwrap();
+            written += blob.len() / 2;
+        }
+        let deadline = std::time::Instant::now() + Duration::from_secs(20);
+        while db_len() < start + CHECKPOINT_BYTES {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "no checkpoint: the database file is {} bytes (from {start})",
+                db_len()
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
     }
 }
