@@ -139,7 +139,7 @@ def main():
     if os.path.exists(o("metrics1.txt")):
         st1 = stage_means_ms(o("metrics0.txt"), o("metrics1.txt"))
         st16 = stage_means_ms(o("metrics1.txt"), o("metrics16.txt"))
-        order = ["read", "decode", "engine", "encode", "record"]
+        order = ["read", "wait", "decode", "engine", "encode", "record"]
         fmt = lambda st: ", ".join(f"{k} {st[k]:.2f}" for k in order if k in st)
         row("  server stages, mean ms, 1 client (encode runs beside the engine)", fmt(st1))
         row("  server stages, mean ms, 16 clients", fmt(st16))

@@ -139,6 +139,11 @@ async fn metrics_count_requests_and_locate_outcomes() {
     ] {
         assert!(text.contains(want), "/metrics lacks {want}:\n{text}");
     }
+    // where the inline locates' time went, stage by stage: two locates each
+    for stage in ["read", "wait", "decode", "engine", "encode", "record"] {
+        let want = format!("portloc_locate_stage_seconds_count{{stage=\"{stage}\"}} 2");
+        assert!(text.contains(&want), "/metrics lacks {want}:\n{text}");
+    }
     let info: Value = app
         .client
         .get(app.url("/v1/info"))

@@ -154,8 +154,9 @@ pub async fn locate(State(state): State<AppState>, headers: HeaderMap, body: Bod
 }
 
 /// Records the time a stage of an inline locate took since `since`, in
-/// `portloc_locate_stage_seconds{stage}` (read, decode, engine, encode,
-/// record): where a locate's time goes, by the server's own clock.
+/// `portloc_locate_stage_seconds{stage}` (read, wait for a core, decode,
+/// engine, encode, record): where a locate's time goes, by the
+/// server's own clock.
 fn stage_time(stage: &'static str, since: std::time::Instant) {
     metrics::histogram!("portloc_locate_stage_seconds", "stage" => stage)
         .record(since.elapsed().as_secs_f64());
@@ -276,9 +277,11 @@ async fn run(
     let limits = state.config.limits.scan_limits();
     let keep_scan = state.config.results_store_inline_scans;
     let pool = tokio::runtime::Handle::current();
+    let cpu = cpu_permit(&state).await;
     let joined = tokio::task::spawn_blocking(move || {
         // moved in: a client that goes away does not free the slot while the engine runs
         let permit = permit;
+        let _cpu = cpu;
         let t = std::time::Instant::now();
         let mut req: LocateRequest = api::decode_locate(format, &bytes)?;
         drop(bytes);
@@ -398,8 +401,10 @@ async fn run(
         None => req.options(),
     };
     let inline = req.capture_id.is_none();
+    let cpu = cpu_permit(&state).await;
     let joined = tokio::task::spawn_blocking(move || {
         let permit = permit;
+        let _cpu = cpu;
         let out = api::bays::locate_through(&scan, &opts, limits, bay.as_ref());
         let kept = (keep_scan && inline).then(|| crate::storage::EncodedScan::encode(&scan));
         (out, kept, permit)
@@ -429,6 +434,16 @@ async fn run(
             permit,
         }),
     )
+}
+
+/// A turn on a core for a locate's decode and engine (see
+/// `AppState::cpu_permits`), waited for in the locate's slot. The semaphore
+/// is never closed; were it, the locate would run without a turn.
+async fn cpu_permit(state: &AppState) -> Option<tokio::sync::OwnedSemaphorePermit> {
+    let t = std::time::Instant::now();
+    let permit = state.cpu_permits.clone().acquire_owned().await.ok();
+    stage_time("wait", t);
+    permit
 }
 
 /// The first stage of a locate, on the blocking pool: decoded and, for an

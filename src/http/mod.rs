@@ -39,6 +39,11 @@ pub use problem_response::ProblemResponse;
 pub struct AppState {
     pub config: Arc<Config>,
     pub locate_permits: Arc<Semaphore>,
+    /// The inline locates that may decode and locate at once: one per core.
+    /// A locate past them waits in its slot (it is not shed): more
+    /// CPU-bound threads than cores only slow each other, and the database
+    /// writer's thread with them, which every locate's record waits for.
+    pub cpu_permits: Arc<Semaphore>,
     pub storage: Arc<dyn Storage>,
     pub job_waker: JobWaker,
     pub job_stats: Arc<JobStats>,
@@ -189,6 +194,9 @@ impl Application {
         spawn_pruner(storage.clone(), config.retention.clone(), stop_jobs.clone());
         let state = AppState {
             locate_permits: Arc::new(Semaphore::new(config.limits.max_concurrent_locates.max(1))),
+            cpu_permits: Arc::new(Semaphore::new(
+                std::thread::available_parallelism().map_or(1, |n| n.get()),
+            )),
             config: Arc::new(config),
             storage: storage.clone(),
             job_waker: runner.waker(),
