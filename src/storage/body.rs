@@ -29,6 +29,37 @@
 //! - `claim_job()` and `hold_callbacks()`: taking work (`FOR UPDATE SKIP
 //!   LOCKED` on PostgreSQL, one `BEGIN IMMEDIATE` transaction on SQLite).
 
+/// Closes a pooled connection on drop unless [`CloseUnlessDone::done`] was
+/// called: a relaxed write whose future is dropped half-way (a cut-off task)
+/// may leave its connection relaxed, and such a connection is closed, never
+/// handed back (the pool opens a fresh, durable one).
+pub(crate) struct CloseUnlessDone<'a, DB: sqlx::Database> {
+    conn: &'a mut sqlx::pool::PoolConnection<DB>,
+    done: bool,
+}
+
+impl<'a, DB: sqlx::Database> CloseUnlessDone<'a, DB> {
+    pub(crate) fn new(conn: &'a mut sqlx::pool::PoolConnection<DB>) -> Self {
+        CloseUnlessDone { conn, done: false }
+    }
+
+    pub(crate) fn conn(&mut self) -> &mut DB::Connection {
+        &mut *self.conn
+    }
+
+    pub(crate) fn done(mut self) {
+        self.done = true;
+    }
+}
+
+impl<DB: sqlx::Database> Drop for CloseUnlessDone<'_, DB> {
+    fn drop(&mut self) {
+        if !self.done {
+            self.conn.close_on_drop();
+        }
+    }
+}
+
 /// What reserving an idempotency key gave.
 pub(crate) enum Reservation {
     Replay(Box<super::JobRecord>),
@@ -55,7 +86,7 @@ pub(crate) use bound;
 
 macro_rules! storage_body {
     ($T:ty, $Row:ty, $Db:ty) => {
-        use $crate::storage::body::{bound, to_i64, Reservation};
+        use $crate::storage::body::{bound, to_i64, CloseUnlessDone, Reservation};
         use $crate::storage::rows::{self, Columns, SqlType, Stored};
 
         /// A statement of this backend, with its parameters.
@@ -128,7 +159,8 @@ macro_rules! storage_body {
             /// waiting for the disk for this commit only and leaves the writer
             /// as durable as it came (see StorageOptions). A relaxed form that
             /// fails part-way is followed by `RESTORE_COMMIT`; a connection it
-            /// cannot restore is closed, never handed back less durable.
+            /// cannot restore, or whose write is cut off (its future dropped),
+            /// is closed, never handed back less durable.
             async fn write_result(&self, r: &ResultInsert, lease_token: Option<&str>) -> Result<u64> {
                 let [insert, record] = if self.results_fsync {
                     [sql::INSERT_RESULT, sql::RECORD_POSITION]
@@ -140,7 +172,9 @@ macro_rules! storage_body {
                     None => Self::bind_result(insert, r),
                 };
                 let mut conn = self.writer.acquire().await?;
-                let done = statement.execute(&mut *conn).await;
+                let mut guard = CloseUnlessDone::<$Db>::new(&mut conn);
+                let done = statement.execute(guard.conn()).await;
+                guard.done();
                 if done.is_ok() {
                     self.wrote_result(r.scan.as_ref().map_or(0, Vec::len) + r.response.len());
                 }

@@ -295,4 +295,31 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     }
+
+    /// A relaxed write cut off half-way (its future dropped while its INSERT
+    /// waits for the write lock, so the restore after it never runs) does
+    /// not hand the writer back relaxed: that connection is closed, and the
+    /// next write gets a durable one.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_relaxed_write_cut_off_half_way_leaves_no_relaxed_writer() {
+        use sqlx::Connection;
+        let dir = tempfile::tempdir().unwrap();
+        let s = SqliteStorage::open(dir.path()).await.unwrap();
+        let mut other =
+            sqlx::SqliteConnection::connect_with(&SqliteConnectOptions::new().filename(s.path()))
+                .await
+                .unwrap();
+        sqlx::query("BEGIN IMMEDIATE")
+            .execute(&mut other)
+            .await
+            .unwrap();
+        let cut =
+            tokio::time::timeout(Duration::from_millis(300), s.put_result(a_result("locate")))
+                .await;
+        assert!(cut.is_err(), "the write should wait for the lock");
+        sqlx::query("ROLLBACK").execute(&mut other).await.unwrap();
+        assert_eq!(writer_synchronous(&s).await, 2);
+        s.put_result(a_result("locate")).await.unwrap();
+        assert_eq!(writer_synchronous(&s).await, 2);
+    }
 }
