@@ -76,9 +76,10 @@ pub(super) fn merge_stacked(mut comps: Vec<Component>, max_gap: usize) -> Vec<Co
 pub(super) fn components(g: &Grid) -> Vec<Component> {
     let mut seen = vec![false; g.rows * BINS];
     let mut out = Vec::new();
+    // hole cells lie only in the active bins (`Grid::find_near`)
     for r in 0..g.rows {
-        for b in 0..BINS {
-            if seen[g.idx(r, b)] || !g.is_hole(r, b) {
+        for &b in &g.active {
+            if seen[g.idx(r, b)] || !g.hole[g.idx(r, b)] {
                 continue;
             }
             let mut stack = vec![(r, b)];
@@ -86,16 +87,15 @@ pub(super) fn components(g: &Grid) -> Vec<Component> {
             let mut cells = Vec::new();
             while let Some((cr, cb)) = stack.pop() {
                 cells.push((cr, cb));
-                let mut nb = vec![((cb + 1) % BINS, cr), ((cb + BINS - 1) % BINS, cr)];
-                if cr > 0 {
-                    nb.push((cb, cr - 1));
-                }
-                if cr + 1 < g.rows {
-                    nb.push((cb, cr + 1));
-                }
-                for (nb_b, nb_r) in nb {
+                let nb = [
+                    Some(((cb + 1) % BINS, cr)),
+                    Some(((cb + BINS - 1) % BINS, cr)),
+                    (cr > 0).then(|| (cb, cr - 1)),
+                    (cr + 1 < g.rows).then(|| (cb, cr + 1)),
+                ];
+                for (nb_b, nb_r) in nb.into_iter().flatten() {
                     let i = g.idx(nb_r, nb_b);
-                    if !seen[i] && g.is_hole(nb_r, nb_b) {
+                    if !seen[i] && g.hole[i] {
                         seen[i] = true;
                         stack.push((nb_r, nb_b));
                     }
@@ -208,6 +208,8 @@ mod tests {
                 g.holey[i] = if hole(r, b) { 2 } else { 0 };
             }
         }
+        g.find_active();
+        g.find_near();
         g
     }
 

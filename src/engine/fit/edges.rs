@@ -79,6 +79,82 @@ pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64,
     Some(((a + b) / 2.0, (b - a).abs() / 12f64.sqrt()))
 }
 
+/// Sorts `v` by `cmp`, a total order with no two elements equal (so every
+/// correct sort gives the same order), by merging its ascending runs: a
+/// layer's samples are its rotations one after the other, each in angle
+/// order, so a handful of runs (reversed first when they descend, as a
+/// clockwise scan's do). More than `MAX_RUNS` runs: an ordinary sort.
+pub(super) fn sort_runs<T: Copy>(
+    v: &mut [T],
+    cmp: impl Fn(&T, &T) -> std::cmp::Ordering,
+    buf: &mut Vec<T>,
+) {
+    use std::cmp::Ordering::Greater;
+    const MAX_RUNS: usize = 16;
+    let n = v.len();
+    if n < 2 {
+        return;
+    }
+    let descents = v
+        .windows(2)
+        .filter(|w| cmp(&w[0], &w[1]) == Greater)
+        .count();
+    if 2 * descents > n - 1 {
+        v.reverse();
+    }
+    // run boundaries: 0, the start of every run after the first, n
+    let mut bounds = vec![0];
+    bounds.extend((1..n).filter(|&i| cmp(&v[i - 1], &v[i]) == Greater));
+    bounds.push(n);
+    if bounds.len() - 1 > MAX_RUNS {
+        v.sort_unstable_by(cmp);
+        return;
+    }
+    // merge neighbouring runs pairwise until one is left
+    while bounds.len() > 2 {
+        let mut next = Vec::with_capacity(bounds.len() / 2 + 2);
+        let mut k = 0;
+        while k + 1 < bounds.len() {
+            next.push(bounds[k]);
+            if k + 2 < bounds.len() {
+                merge(v, bounds[k], bounds[k + 1], bounds[k + 2], &cmp, buf);
+                k += 2;
+            } else {
+                k += 1; // a lone last run
+            }
+        }
+        next.push(n);
+        bounds = next;
+    }
+}
+
+/// Merges the ascending runs `v[lo..mid]` and `v[mid..hi]`; of two equal
+/// elements the left run's comes first.
+fn merge<T: Copy>(
+    v: &mut [T],
+    lo: usize,
+    mid: usize,
+    hi: usize,
+    cmp: &impl Fn(&T, &T) -> std::cmp::Ordering,
+    buf: &mut Vec<T>,
+) {
+    buf.clear();
+    buf.extend_from_slice(&v[lo..mid]);
+    let (mut i, mut j, mut o) = (0, mid, lo);
+    while i < buf.len() && j < hi {
+        if cmp(&v[j], &buf[i]) == std::cmp::Ordering::Less {
+            v[o] = v[j];
+            j += 1;
+        } else {
+            v[o] = buf[i];
+            i += 1;
+        }
+        o += 1;
+    }
+    // what is left of the right run is in place already
+    v[o..o + buf.len() - i].copy_from_slice(&buf[i..]);
+}
+
 /// The wall a candidate's edges are placed on, and how its samples are told
 /// apart: within `band` of the wall is wall, beyond `jump` is hole.
 pub(super) struct Frame<'a> {
@@ -177,10 +253,15 @@ pub(super) fn edge_points(
         by_row[smp.row - lo].push((s, class, is_drop, n as u32));
     }
     let mut edges: Vec<RowEdges> = Vec::new();
+    let mut scratch = Vec::new();
     for (k, v) in by_row.iter_mut().enumerate() {
         let z = rows[lo + k].0;
-        // the stable sort's order, by an unstable sort on (s, place)
-        v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.3.cmp(&b.3)));
+        // the stable sort's order: sorted on (s, place), a total order
+        sort_runs(
+            v,
+            |a, b| a.0.total_cmp(&b.0).then(a.3.cmp(&b.3)),
+            &mut scratch,
+        );
         // Without far returns in the hole (nothing behind the port), missing
         // returns are the hole; with them, missing returns are edge pixels.
         let core: Vec<&(f64, Class, bool, u32)> = v
@@ -250,6 +331,45 @@ pub(super) fn edge_points(
 mod tests {
     use super::*;
     use Class::{Hole, Ignore, Wall as W};
+
+    #[test]
+    fn sorting_by_runs_is_sorting() {
+        // rotations one after the other, ascending or descending, with equal
+        // keys (told apart by their place), and data without runs
+        let mut x: u64 = 7;
+        let mut next = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let cmp = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        let mut buf = Vec::new();
+        for case in 0..60 {
+            let runs = 1 + case % 7;
+            let per = [0, 1, 2, 13, 40][case % 5];
+            let mut v: Vec<(f64, u32)> = Vec::new();
+            for _ in 0..runs {
+                let start = next() * 10.0;
+                let mut s = start;
+                for _ in 0..per {
+                    // quantised: equal keys happen
+                    s += (next() * 4.0).floor() * 0.25;
+                    v.push((if case % 2 == 0 { s } else { -s }, 0));
+                }
+            }
+            if case % 11 == 0 {
+                v = (0..200).map(|_| ((next() * 8.0).floor(), 0)).collect();
+            }
+            for (k, e) in v.iter_mut().enumerate() {
+                e.1 = k as u32;
+            }
+            let mut want = v.clone();
+            want.sort_unstable_by(cmp);
+            sort_runs(&mut v, cmp, &mut buf);
+            assert_eq!(v, want, "case {case}");
+        }
+    }
 
     #[test]
     fn a_surface_close_behind_moves_the_split_to_the_midpoint() {

@@ -95,6 +95,11 @@ pub(super) struct Grid {
     pub(super) wall: Vec<f64>,
     /// per cell: a hole cell or next to one (samples there may be edge pixels)
     pub(super) near: Vec<bool>,
+    /// per cell: a hole cell ([`Grid::is_hole`]), set with `near`
+    pub(super) hole: Vec<bool>,
+    /// the bins that hold a sample in any row, ascending: no other bin has
+    /// a wall, a hole cell or a cell next to one but in the bins beside them
+    pub(super) active: Vec<usize>,
     /// The range noise of one sample, estimated from the scan (mm): see
     /// [`range_noise`].
     pub(super) noise_mm: f64,
@@ -116,6 +121,8 @@ impl Grid {
             holey: vec![0; n],
             wall: vec![f64::NAN; BINS],
             near: Vec::new(),
+            hole: Vec::new(),
+            active: Vec::new(),
             noise_mm: 0.0,
             jump_mm: 0.0,
             sum: vec![0.0; n],
@@ -138,7 +145,8 @@ impl Grid {
     pub(super) fn find_walls(&mut self, jump: f64, known: std::ops::Range<usize>) {
         let rows = self.rows;
         let mut col = Vec::with_capacity(rows);
-        for b in 0..BINS {
+        // a bin outside `active` has no cell range, so no wall
+        for &b in &self.active {
             if known.contains(&b) {
                 continue;
             }
@@ -171,13 +179,25 @@ impl Grid {
             }
         }
     }
+    /// The bins with a sample in any row (`active`), from the totals.
+    pub(super) fn find_active(&mut self) {
+        let mut any = [false; BINS];
+        for row in self.total.chunks_exact(BINS) {
+            for (a, &t) in any.iter_mut().zip(row) {
+                *a |= t > 0;
+            }
+        }
+        self.active = (0..BINS).filter(|&b| any[b]).collect();
+    }
     /// The hole mask, then each cell's 3×3 neighbourhood of it (rows clamped,
-    /// bins around the circle).
+    /// bins around the circle). Only the `active` bins can hold a hole cell
+    /// (a cell without samples is none), so only they and the bins beside
+    /// them are visited; every other cell is false.
     pub(super) fn find_near(&mut self) {
         let rows = self.rows;
         let mut hole = vec![false; rows * BINS];
         for r in 0..rows {
-            for b in 0..BINS {
+            for &b in &self.active {
                 hole[r * BINS + b] = self.is_hole(r, b);
             }
         }
@@ -185,19 +205,27 @@ impl Grid {
         let mut vert = vec![false; rows * BINS];
         for r in 0..rows {
             let (r0, r1) = (r.saturating_sub(1), (r + 1).min(rows - 1));
-            for b in 0..BINS {
+            for &b in &self.active {
                 vert[r * BINS + b] = hole[r0 * BINS + b] | hole[r * BINS + b] | hole[r1 * BINS + b];
             }
         }
-        // then the bins either side, around the circle
+        // then the bins either side, around the circle: the active bins
+        // and their neighbours
+        let mut reach = [false; BINS];
+        for &b in &self.active {
+            reach[(b + BINS - 1) % BINS] = true;
+            reach[b] = true;
+            reach[(b + 1) % BINS] = true;
+        }
         let mut near = vec![false; rows * BINS];
         for r in 0..rows {
             let v = &vert[r * BINS..(r + 1) * BINS];
-            for b in 0..BINS {
+            for b in (0..BINS).filter(|&b| reach[b]) {
                 near[r * BINS + b] = v[(b + BINS - 1) % BINS] | v[b] | v[(b + 1) % BINS];
             }
         }
         self.near = near;
+        self.hole = hole;
     }
 }
 
@@ -337,7 +365,8 @@ pub(super) fn build_grid_within(
             });
         }
     }
-    g.noise_mm = range_noise(&sum, &n_valid, rows.len());
+    g.find_active();
+    g.noise_mm = range_noise(&sum, &n_valid, rows.len(), &g.active);
     (g.sum, g.n_valid) = (sum, n_valid);
     // The wall per bin is the median of its lowest cluster of cell minima,
     // up to about 1.2 sigma below the wall for five returns a cell; a return
@@ -392,13 +421,16 @@ pub(super) const NOISE_JUMP_SIGMAS: f64 = 4.2;
 /// vertical wall's range does not change with height), each scaled to one
 /// sample's, then 1.4826 × their median absolute value. The port's edges
 /// and what lies behind it are a minority of the pairs; 0 without pairs.
-pub(super) fn range_noise(sum: &[f64], n_valid: &[u32], rows: usize) -> f64 {
+/// `bins` holds (at least) every bin with a return in some row, ascending.
+pub(super) fn range_noise(sum: &[f64], n_valid: &[u32], rows: usize, bins: &[usize]) -> f64 {
     // The bins that hold returns in any row (a window's grid: a few dozen of
     // the 360), each cell's mean range once (each is in two pairs), and the
     // scale sqrt(1/na + 1/nb) from a table for the small counts: the same
     // values as computing each pair's on its own, without its chain of four
     // divisions and a square root.
-    let used: Vec<usize> = (0..BINS)
+    let used: Vec<usize> = bins
+        .iter()
+        .copied()
         .filter(|&k| (0..rows).any(|r| n_valid[r * BINS + k] > 0))
         .collect();
     let mean: Vec<f64> = (0..rows)
@@ -712,9 +744,10 @@ mod tests {
                 sum[r * BINS + b] += 80.0 * f64::from(n[r * BINS + b]);
             }
         }
-        let s = range_noise(&sum, &n, rows);
+        let all: Vec<usize> = (0..BINS).collect();
+        let s = range_noise(&sum, &n, rows, &all);
         assert!((s - 4.0).abs() < 0.2, "{s}");
-        assert_eq!(range_noise(&sum, &n, 1), 0.0);
+        assert_eq!(range_noise(&sum, &n, 1, &all), 0.0);
     }
 
     #[test]
