@@ -216,22 +216,25 @@ mod simd {
         (kept as usize, below as usize, ge.map(|v| v as usize))
     }
 
-    /// Sums over the points with |d| < cut of 1, t and t² (t along the line).
+    /// Sums over the points with |d| < cut of 1, t and t² (t along the line),
+    /// and how many they are (the sum of ones, exact in f64: one counter
+    /// fewer in the loop).
     #[inline(always)]
     pub fn inlier_moments(xs: &[f64], ys: &[f64], line: &Line, cut: f64) -> ([f64; 3], usize) {
         let n = xs.len().min(ys.len());
         let (xs, ys) = (&xs[..n], &ys[..n]);
         let (tx, ty) = (-line.ny, line.nx);
         let mut acc = [[0.0f64; LANES]; 3];
-        let mut count = 0u64;
-        let mut step = |acc: &mut [[f64; LANES]; 3], l: usize, x: f64, y: f64| {
+        let step = |acc: &mut [[f64; LANES]; 3], l: usize, x: f64, y: f64| {
             let keep = line.signed_distance(x, y).abs() < cut;
             let t = tx * x + ty * y;
-            let (one, t) = if keep { (1.0, t) } else { (0.0, 0.0) };
+            // a mask product, not a select: it vectorises (t × 0 adds a
+            // zero of either sign, which changes no sum)
+            let one = f64::from(u8::from(keep));
+            let t = t * one;
             acc[0][l] += one;
             acc[1][l] += t;
             acc[2][l] += t * t;
-            count += keep as u64;
         };
         let m = n - n % LANES;
         for (x, y) in xs[..m].chunks_exact(LANES).zip(ys[..m].chunks_exact(LANES)) {
@@ -242,10 +245,8 @@ mod simd {
         for i in m..n {
             step(&mut acc, i - m, xs[i], ys[i]);
         }
-        (
-            [lane_sum(&acc[0]), lane_sum(&acc[1]), lane_sum(&acc[2])],
-            count as usize,
-        )
+        let ones = lane_sum(&acc[0]);
+        ([ones, lane_sum(&acc[1]), lane_sum(&acc[2])], ones as usize)
     }
 
     /// Appends to `out` the values `v` of `a` with `lo <= v < hi` and

@@ -84,6 +84,7 @@ pub(super) fn trig_table() -> &'static TrigTable {
 }
 
 /// The (layer, bin) grid.
+#[derive(Clone)]
 pub(super) struct Grid {
     pub(super) rows: usize,
     /// per cell: minimum valid range (INFINITY if none)
@@ -201,16 +202,9 @@ impl Grid {
                 hole[r * BINS + b] = self.is_hole(r, b);
             }
         }
-        // rows first: a hole in the row below, this one or the one above
-        let mut vert = vec![false; rows * BINS];
-        for r in 0..rows {
-            let (r0, r1) = (r.saturating_sub(1), (r + 1).min(rows - 1));
-            for &b in &self.active {
-                vert[r * BINS + b] = hole[r0 * BINS + b] | hole[r * BINS + b] | hole[r1 * BINS + b];
-            }
-        }
-        // then the bins either side, around the circle: the active bins
-        // and their neighbours
+        // the bins either side, around the circle: the active bins and
+        // their neighbours; a cell is near when a hole cell lies in the row
+        // below, this one or the one above, in its bin or the bins beside
         let mut reach = [false; BINS];
         for &b in &self.active {
             reach[(b + BINS - 1) % BINS] = true;
@@ -219,9 +213,10 @@ impl Grid {
         }
         let mut near = vec![false; rows * BINS];
         for r in 0..rows {
-            let v = &vert[r * BINS..(r + 1) * BINS];
+            let (r0, r1) = (r.saturating_sub(1), (r + 1).min(rows - 1));
+            let vert = |b: usize| hole[r0 * BINS + b] | hole[r * BINS + b] | hole[r1 * BINS + b];
             for b in (0..BINS).filter(|&b| reach[b]) {
-                near[r * BINS + b] = v[(b + BINS - 1) % BINS] | v[b] | v[(b + 1) % BINS];
+                near[r * BINS + b] = vert((b + BINS - 1) % BINS) | vert(b) | vert((b + 1) % BINS);
             }
         }
         self.near = near;
@@ -254,22 +249,25 @@ pub(super) fn build_grid(
 }
 
 /// [`build_grid`] of a `Span::Window`, taking the cells of its whole bins
-/// from `within`, a grid of the same scan whose span holds them: only the
-/// samples of the window's partial end bins are visited again (and every
-/// sample of the window, for the far counts, if the noise gives another
-/// threshold). The grid is the one `build_grid` builds, bit for bit.
+/// from `within`, a grid of the same scan whose span holds them, and built
+/// in its storage (it is used up): only the samples of the window's partial
+/// end bins are visited again (and every sample of the window, for the far
+/// counts, if the noise gives another threshold), and the cells outside the
+/// whole bins are emptied. The grid is the one `build_grid` builds, bit for
+/// bit.
 pub(super) fn build_grid_within(
     scan: &Scan,
     rows: &[(f64, Vec<usize>)],
     ix: &AngleIndex,
     span: Span,
     jump: f64,
-    within: Option<&Grid>,
+    within: Option<Grid>,
 ) -> Grid {
-    let mut g = Grid::new(rows.len());
     // the whole bins [b0, b1) a `within` grid gives
-    let whole = match (span, within) {
-        (Span::Window(lo, hi), Some(_)) if lo > 0.0 && hi < 360.0 && lo.ceil() < hi.floor() => {
+    let whole = match (span, &within) {
+        (Span::Window(lo, hi), Some(w))
+            if lo > 0.0 && hi < 360.0 && lo.ceil() < hi.floor() && w.rows == rows.len() =>
+        {
             Some((lo, hi, lo.ceil() as usize, hi.floor() as usize))
         }
         _ => None,
@@ -286,15 +284,28 @@ pub(super) fn build_grid_within(
         let p3 = partition_near(ang, hi, |a| a <= hi).max(p2);
         [(p0, p1), (p2, p3)]
     };
-    if let (Some((_, _, b0, b1)), Some(w)) = (whole, within) {
-        for r in 0..rows.len() {
-            let c = r * BINS;
-            g.min[c + b0..c + b1].copy_from_slice(&w.min[c + b0..c + b1]);
-            g.total[c + b0..c + b1].copy_from_slice(&w.total[c + b0..c + b1]);
-            g.sum[c + b0..c + b1].copy_from_slice(&w.sum[c + b0..c + b1]);
-            g.n_valid[c + b0..c + b1].copy_from_slice(&w.n_valid[c + b0..c + b1]);
+    // `within`'s storage with every cell outside the whole bins as a new
+    // grid's (its far counts and walls are judged once the threshold is
+    // known), and `within`'s threshold; else a new grid
+    let (mut g, within_jump) = match (whole, within) {
+        (Some((_, _, b0, b1)), Some(mut w)) => {
+            for r in 0..rows.len() {
+                let c = r * BINS;
+                for out in [c..c + b0, c + b1..c + BINS] {
+                    w.min[out.clone()].fill(f64::INFINITY);
+                    w.total[out.clone()].fill(0);
+                    w.sum[out.clone()].fill(0.0);
+                    w.n_valid[out.clone()].fill(0);
+                    w.holey[out].fill(0);
+                }
+            }
+            w.wall[..b0].fill(f64::NAN);
+            w.wall[b1..].fill(f64::NAN);
+            let jump = w.jump_mm;
+            (w, Some(jump))
         }
-    }
+        _ => (Grid::new(rows.len()), None),
+    };
     let ranges = |ri: usize| -> [(usize, usize); 2] {
         let ang = ix.angles(scan, ri);
         match span {
@@ -378,15 +389,13 @@ pub(super) fn build_grid_within(
     let jump = jump.max(NOISE_JUMP_SIGMAS * g.noise_mm);
     g.jump_mm = jump;
     // the walls and the far counts of the whole bins are `within`'s when its
-    // threshold is this one (a bin's wall is its column's)
-    let reuse = match (whole, within) {
-        (Some((_, _, b0, b1)), Some(w)) if w.jump_mm == jump => {
-            g.wall[b0..b1].copy_from_slice(&w.wall[b0..b1]);
-            for r in 0..rows.len() {
-                let c = r * BINS;
-                g.holey[c + b0..c + b1].copy_from_slice(&w.holey[c + b0..c + b1]);
-            }
-            Some(b0..b1)
+    // threshold is this one (a bin's wall is its column's); else none is
+    let reuse = match (whole, within_jump) {
+        (Some((_, _, b0, b1)), Some(wj)) if wj == jump => Some(b0..b1),
+        (_, Some(_)) => {
+            g.wall.fill(f64::NAN);
+            g.holey.fill(0);
+            None
         }
         _ => None,
     };
@@ -533,8 +542,24 @@ impl AngleIndex {
                 if descents == 0 {
                     return None;
                 }
-                let mut idx: Vec<u32> = (0..a.len() as u32).collect();
-                idx.sort_by(|&x, &y| a[x as usize].total_cmp(&a[y as usize]));
+                let n = a.len();
+                // one turn started mid-circle: two ascending runs, the second
+                // wholly below the first, so the stable sort puts the second
+                // before the first (no sort needed)
+                let wrap = if descents == 1 {
+                    let d = a.windows(2).position(|w| w[0] > w[1]).unwrap_or(0) + 1;
+                    (a[n - 1] < a[0]).then_some(d)
+                } else {
+                    None
+                };
+                let idx: Vec<u32> = match wrap {
+                    Some(d) => (d as u32..n as u32).chain(0..d as u32).collect(),
+                    None => {
+                        let mut idx: Vec<u32> = (0..n as u32).collect();
+                        idx.sort_by(|&x, &y| a[x as usize].total_cmp(&a[y as usize]));
+                        idx
+                    }
+                };
                 let ang = idx.iter().map(|&i| a[i as usize]).collect();
                 Some((ang, idx))
             })
@@ -810,6 +835,39 @@ mod tests {
     }
 
     #[test]
+    fn the_angle_index_is_the_stable_sort() {
+        let rot = |angle_deg: Vec<f64>| Rotation {
+            z_mm: 0.0,
+            distance_mm: vec![300.0; angle_deg.len()],
+            angle_deg,
+            quality: None,
+        };
+        let turn: Vec<f64> = (0..720).map(|k| k as f64 * 0.5).collect();
+        let mid = [&turn[300..], &turn[..300]].concat();
+        // the same angle at both ends, a repeated angle, two descents
+        let mut ends = mid.clone();
+        ends.push(150.0);
+        let mut twice = mid.clone();
+        twice[10] = twice[9];
+        let two = [&turn[500..], &turn[..200], &turn[200..500]].concat();
+        let rotations: Vec<Rotation> = [turn, mid, ends, twice, two].into_iter().map(rot).collect();
+        let scan = Scan {
+            sensor: SensorPose::new(0.0, 0.0, 0.0, AngleDirection::Cw),
+            rotations,
+        };
+        let ix = AngleIndex::new(&scan);
+        assert!(ix.sorted[0].is_none());
+        for (ri, r) in scan.rotations.iter().enumerate().skip(1) {
+            let a = &r.angle_deg;
+            let mut want: Vec<u32> = (0..a.len() as u32).collect();
+            want.sort_by(|&x, &y| a[x as usize].total_cmp(&a[y as usize]));
+            let (ang, idx) = ix.sorted[ri].as_ref().unwrap();
+            assert_eq!(idx, &want, "rotation {ri}");
+            assert!(ang.iter().zip(idx).all(|(&x, &i)| x == a[i as usize]));
+        }
+    }
+
+    #[test]
     fn the_grid_finds_the_wall_and_the_hole() {
         let (scan, rows) = holed_scan();
         let ix = AngleIndex::new(&scan);
@@ -840,8 +898,14 @@ mod tests {
         );
         for (lo, hi) in [(150.0, 200.0), (150.5, 199.75), (170.25, 173.5)] {
             let direct = build_grid(&scan, &rows, &ix, Span::Window(lo, hi), 12.0);
-            let taken =
-                build_grid_within(&scan, &rows, &ix, Span::Window(lo, hi), 12.0, Some(&wide));
+            let taken = build_grid_within(
+                &scan,
+                &rows,
+                &ix,
+                Span::Window(lo, hi),
+                12.0,
+                Some(wide.clone()),
+            );
             assert_eq!(direct.min, taken.min);
             assert_eq!((&direct.total, &direct.holey), (&taken.total, &taken.holey));
             assert_eq!((&direct.sum, &direct.n_valid), (&taken.sum, &taken.n_valid));

@@ -235,23 +235,28 @@ pub fn locate(scan: &Scan, cfg: &LocateConfig) -> Result<Location, LocateError> 
         }
         _ => None,
     };
-    // The port window's grid; where the reference's grid holds the window
-    // (the paper's rig), its cells are taken from there.
-    let within = full_grid.as_ref().and_then(|(g, center, reach)| {
+    // The reference plane is fitted on the reference's grid first: the port
+    // window's grid is then built in its storage where it holds the window
+    // (the paper's rig), taking its cells from there.
+    let reference = match (&cfg.reference, &full_grid) {
+        (Some(r), Some((full, _, _))) => {
+            Some((r, fit_reference(&mut sm, r, full, p.wall_grow_deg)?))
+        }
+        _ => None,
+    };
+    let within = full_grid.and_then(|(g, center, reach)| {
         let (lo, hi) = cfg.window_deg?;
         let (a, b) = (wrap180(lo - center), wrap180(hi - center));
-        (a.abs() <= *reach && b.abs() <= *reach && a <= b).then_some(g)
+        (a.abs() <= reach && b.abs() <= reach && a <= b).then_some(g)
     });
     let grid = build_grid_within(scan, &rows, &sm.index, window_span, p.hole_jump_mm, within);
-    let full_grid = full_grid.map(|(g, _, _)| g);
-    let reference = match &cfg.reference {
-        Some(r) => {
-            let full = full_grid.as_ref().unwrap_or(&grid);
-            let (w, beta, plane) = fit_reference(&mut sm, r, full, p.wall_grow_deg)?;
-            Some((w, beta, r.ideal_deg, plane))
-        }
-        None => None,
+    // without a window the port's grid is the reference's
+    let reference = match (&cfg.reference, reference) {
+        (_, Some(fitted)) => Some(fitted),
+        (Some(r), None) => Some((r, fit_reference(&mut sm, r, &grid, p.wall_grow_deg)?)),
+        (None, None) => None,
     };
+    let reference = reference.map(|(r, (w, beta, plane))| (w, beta, r.ideal_deg, plane));
     let mut reason = Reasons::default();
     let comps = merge_stacked(components(&grid), 2);
     let cands = screen(comps, &grid, &rows, cfg, &mut reason);
