@@ -187,25 +187,22 @@ mod simd {
         out
     }
 
-    /// |distance| of each point to `line` into `out`, and how many are
-    /// below `limit`, below `edges[0]`, and at or above each edge (while
-    /// below `limit`).
+    /// How many points have a |distance| to `line` below `limit`, below
+    /// `edges[0]`, and at or above each edge (while below `limit`).
     #[inline(always)]
     pub fn abs_dist_counts(
         xs: &[f64],
         ys: &[f64],
         line: &Line,
-        out: &mut [f64],
         limit: f64,
         edges: &[f64; 5],
     ) -> (usize, usize, [usize; 5]) {
-        let n = xs.len().min(ys.len()).min(out.len());
-        let (xs, ys, out) = (&xs[..n], &ys[..n], &mut out[..n]);
+        let n = xs.len().min(ys.len());
+        let (xs, ys) = (&xs[..n], &ys[..n]);
         let (mut kept, mut below) = (0u64, 0u64);
         let mut ge = [0u64; 5];
-        for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
+        for (&x, &y) in xs.iter().zip(ys) {
             let a = line.signed_distance(x, y).abs();
-            *o = a;
             let k = a < limit;
             kept += k as u64;
             below += (k & (a < edges[0])) as u64;
@@ -249,19 +246,30 @@ mod simd {
         ([ones, lane_sum(&acc[1]), lane_sum(&acc[2])], ones as usize)
     }
 
-    /// Appends to `out` the values `v` of `a` with `lo <= v < hi` and
-    /// `v < limit`, in order: the test of 64 values is packed into a bit
-    /// mask (vector compares, no branch per value), then the few set bits
-    /// are visited.
+    /// Appends to `out` the |distances| `v` of the points to `line` with
+    /// `lo <= v < hi` and `v < limit`, in order: the test of 64 values is
+    /// packed into a bit mask (vector compares, no branch per value), then
+    /// the few set bits are visited (their distances computed again, the
+    /// same expression, so the same bits).
     #[inline(always)]
-    pub fn select_range(a: &[f64], lo: f64, hi: f64, limit: f64, out: &mut Vec<f64>) {
-        for c in a.chunks(64) {
+    pub fn select_range(
+        xs: &[f64],
+        ys: &[f64],
+        line: &Line,
+        lo: f64,
+        hi: f64,
+        limit: f64,
+        out: &mut Vec<f64>,
+    ) {
+        for (cx, cy) in xs.chunks(64).zip(ys.chunks(64)) {
             let mut m = 0u64;
-            for (k, &v) in c.iter().enumerate() {
+            for (k, (&x, &y)) in cx.iter().zip(cy).enumerate() {
+                let v = line.signed_distance(x, y).abs();
                 m |= (((v >= lo) & (v < hi) & (v < limit)) as u64) << k;
             }
             while m != 0 {
-                out.push(c[m.trailing_zeros() as usize]);
+                let k = m.trailing_zeros() as usize;
+                out.push(line.signed_distance(cx[k], cy[k]).abs());
                 m &= m - 1;
             }
         }
@@ -298,11 +306,10 @@ mod simd {
             xs: &[f64],
             ys: &[f64],
             line: &Line,
-            out: &mut [f64],
             limit: f64,
             edges: &[f64; 5],
         ) -> (usize, usize, [usize; 5]) {
-            super::abs_dist_counts(xs, ys, line, out, limit, edges)
+            super::abs_dist_counts(xs, ys, line, limit, edges)
         }
 
         #[target_feature(enable = "avx2")]
@@ -316,8 +323,16 @@ mod simd {
         }
 
         #[target_feature(enable = "avx2")]
-        pub unsafe fn select_range(a: &[f64], lo: f64, hi: f64, limit: f64, out: &mut Vec<f64>) {
-            super::select_range(a, lo, hi, limit, out)
+        pub unsafe fn select_range(
+            xs: &[f64],
+            ys: &[f64],
+            line: &Line,
+            lo: f64,
+            hi: f64,
+            limit: f64,
+            out: &mut Vec<f64>,
+        ) {
+            super::select_range(xs, ys, line, lo, hi, limit, out)
         }
 
         #[target_feature(enable = "avx2")]
@@ -328,12 +343,12 @@ mod simd {
 }
 
 /// The exact `median` (element `len / 2` in order) of the kept `|d|`
-/// (those below `limit`), or `None` when fewer than 3 are kept. `a` holds
-/// every `|d|`; the counts locate the median's rank against a window of
+/// (those below `limit`) of the points to `line`, or `None` when fewer than
+/// 3 are kept. The counts locate the median's rank against a window of
 /// edges guessed around the last median, so that usually only the values in
 /// one quarter of it are selected from.
 fn median_kept(
-    a: &[f64],
+    (xs, ys, line): (&[f64], &[f64], &Line),
     limit: f64,
     edges: &[f64; 5],
     (kept, below, ge): (usize, usize, [usize; 5]),
@@ -356,7 +371,7 @@ fn median_kept(
     let (lo, hi, rank) = found.unwrap_or((f64::NEG_INFINITY, f64::INFINITY, k));
     // (no data-dependent branch per value: it would mispredict)
     buf.clear();
-    dispatch!(select_range(a, lo, hi, limit, buf));
+    dispatch!(select_range(xs, ys, line, lo, hi, limit, buf));
     let (_, m, _) = buf.select_nth_unstable_by(rank, |a, b| a.total_cmp(b));
     Some(*m)
 }
@@ -478,11 +493,13 @@ pub fn robust_line_from(
     if n < 3 {
         return None;
     }
-    let (xs, ys): (Vec<f64>, Vec<f64>) = pts.iter().copied().unzip();
+    let mut xs = Vec::with_capacity(n);
+    xs.extend(pts.iter().map(|p| p.0));
+    let mut ys = Vec::with_capacity(n);
+    ys.extend(pts.iter().map(|p| p.1));
     let mut line = start;
     let mut sigma = sigma0.max(cfg.min_sigma);
     let mut buf = Vec::new();
-    let mut absd = vec![0.0; n];
     // the median |residual| is guessed from the last one
     let mut guess = sigma / 1.4826;
     let mut mean = (
@@ -518,8 +535,8 @@ pub fn robust_line_from(
             let limit = 3.0 * cut;
             let g = guess;
             let edges = [g * 0.85, g * 0.925, g, g * 1.075, g * 1.15];
-            let counts = dispatch!(abs_dist_counts(&xs, &ys, &line, &mut absd, limit, &edges));
-            if let Some(m) = median_kept(&absd, limit, &edges, counts, &mut buf) {
+            let counts = dispatch!(abs_dist_counts(&xs, &ys, &line, limit, &edges));
+            if let Some(m) = median_kept((&xs, &ys, &line), limit, &edges, counts, &mut buf) {
                 let new_sigma = (1.4826 * m).max(cfg.min_sigma);
                 scale_settled = (new_sigma - sigma).abs() <= SCALE_SETTLED * sigma;
                 sigma = new_sigma;

@@ -29,14 +29,12 @@ struct RowEdges {
 /// `wall_first`: wall samples are expected before the split. Returns the
 /// edge position and its sigma (gap / sqrt 12).
 pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64, f64)> {
-    let pts: Vec<(f64, bool)> = seq
-        .iter()
-        .filter_map(|&(s, c)| match c {
-            Class::Wall => Some((s, true)),
-            Class::Hole => Some((s, false)),
-            _ => None,
-        })
-        .collect();
+    let mut pts: Vec<(f64, bool)> = Vec::with_capacity(seq.len());
+    pts.extend(seq.iter().filter_map(|&(s, c)| match c {
+        Class::Wall => Some((s, true)),
+        Class::Hole => Some((s, false)),
+        _ => None,
+    }));
     if pts.len() < 2 {
         return None;
     }
@@ -227,7 +225,10 @@ pub(super) fn edge_points(
     };
     let trace = wall.trace();
     // (s, class, a missing return, the sample's place: ties keep their order)
-    let mut by_row: Vec<Vec<(f64, Class, bool, u32)>> = vec![Vec::new(); hi - lo + 1];
+    // room for an even share of the samples in each row
+    let share = near.len() / rows.len().max(1) + 16;
+    let mut by_row: Vec<Vec<(f64, Class, bool, u32)>> =
+        (lo..=hi).map(|_| Vec::with_capacity(share)).collect();
     for (n, (smp, &rw)) in near
         .iter()
         .zip(wall_range)
@@ -253,7 +254,7 @@ pub(super) fn edge_points(
         by_row[smp.row - lo].push((s, class, is_drop, n as u32));
     }
     let mut edges: Vec<RowEdges> = Vec::new();
-    let mut scratch = Vec::new();
+    let (mut scratch, mut seq, mut holes) = (Vec::new(), Vec::new(), Vec::new());
     for (k, v) in by_row.iter_mut().enumerate() {
         let z = rows[lo + k].0;
         // the stable sort's order: sorted on (s, place), a total order
@@ -264,23 +265,25 @@ pub(super) fn edge_points(
         );
         // Without far returns in the hole (nothing behind the port), missing
         // returns are the hole; with them, missing returns are edge pixels.
-        let core: Vec<&(f64, Class, bool, u32)> = v
-            .iter()
-            .filter(|x| (x.0 - s_center).abs() <= s_half)
-            .collect();
-        let far_in_core = core.iter().filter(|x| x.1 == Class::Hole).count();
-        let drop_in_core = core.iter().filter(|x| x.2).count();
-        let walls_in_core = core.iter().filter(|x| x.1 == Class::Wall).count();
+        let in_core = |x: f64| (x - s_center).abs() <= s_half;
+        let (mut far_in_core, mut drop_in_core, mut walls_in_core) = (0, 0, 0);
+        for x in v.iter().filter(|x| in_core(x.0)) {
+            far_in_core += usize::from(x.1 == Class::Hole);
+            drop_in_core += usize::from(x.2);
+            walls_in_core += usize::from(x.1 == Class::Wall);
+        }
         let drop_is_hole = far_in_core < 2 && drop_in_core >= 2;
-        let seq: Vec<(f64, Class)> = v
-            .iter()
-            .map(|&(s, c, d, _)| (s, if d && drop_is_hole { Class::Hole } else { c }))
-            .collect();
-        let holes: Vec<f64> = seq
-            .iter()
-            .filter(|x| x.1 == Class::Hole && (x.0 - s_center).abs() <= s_half)
-            .map(|x| x.0)
-            .collect();
+        seq.clear();
+        seq.extend(
+            v.iter()
+                .map(|&(s, c, d, _)| (s, if d && drop_is_hole { Class::Hole } else { c })),
+        );
+        holes.clear();
+        holes.extend(
+            seq.iter()
+                .filter(|x| x.1 == Class::Hole && in_core(x.0))
+                .map(|x| x.0),
+        );
         // One hole sample is enough for a layer's edges: at 800 mm a small
         // port spans about one beam step of a single rotation.
         if holes.is_empty() || (walls_in_core > 4 * holes.len()) {
@@ -291,14 +294,15 @@ pub(super) fn edge_points(
             });
             continue;
         }
-        let mut hs = holes.clone();
-        let mid = median(&mut hs);
-        let left: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 <= mid).collect();
-        let right: Vec<(f64, Class)> = seq.iter().copied().filter(|x| x.0 >= mid).collect();
+        let mid = median(&mut holes);
+        // `seq` is sorted by s: the samples at or before the middle are a
+        // prefix of it, those at or after it a suffix
+        let left = &seq[..seq.partition_point(|x| x.0 <= mid)];
+        let right = &seq[seq.partition_point(|x| x.0 < mid)..];
         edges.push(RowEdges {
             z,
-            left: best_split(&left, true),
-            right: best_split(&right, false),
+            left: best_split(left, true),
+            right: best_split(right, false),
         });
     }
     // the beam's footprint at the wall: the edge lies somewhere within it
