@@ -253,12 +253,8 @@ mod simd {
     /// same expression, so the same bits).
     #[inline(always)]
     pub fn select_range(
-        xs: &[f64],
-        ys: &[f64],
-        line: &Line,
-        lo: f64,
-        hi: f64,
-        limit: f64,
+        (xs, ys, line): (&[f64], &[f64], &Line),
+        [lo, hi, limit]: [f64; 3],
         out: &mut Vec<f64>,
     ) {
         for (cx, cy) in xs.chunks(64).zip(ys.chunks(64)) {
@@ -324,15 +320,11 @@ mod simd {
 
         #[target_feature(enable = "avx2")]
         pub unsafe fn select_range(
-            xs: &[f64],
-            ys: &[f64],
-            line: &Line,
-            lo: f64,
-            hi: f64,
-            limit: f64,
+            pts: (&[f64], &[f64], &Line),
+            bounds: [f64; 3],
             out: &mut Vec<f64>,
         ) {
-            super::select_range(xs, ys, line, lo, hi, limit, out)
+            super::select_range(pts, bounds, out)
         }
 
         #[target_feature(enable = "avx2")]
@@ -371,7 +363,7 @@ fn median_kept(
     let (lo, hi, rank) = found.unwrap_or((f64::NEG_INFINITY, f64::INFINITY, k));
     // (no data-dependent branch per value: it would mispredict)
     buf.clear();
-    dispatch!(select_range(xs, ys, line, lo, hi, limit, buf));
+    dispatch!(select_range((xs, ys, line), [lo, hi, limit], buf));
     let (_, m, _) = buf.select_nth_unstable_by(rank, |a, b| a.total_cmp(b));
     Some(*m)
 }
