@@ -25,7 +25,8 @@
 //!   deletion, pruning): nothing more on SQLite, whose write lock does it;
 //!   PostgreSQL's advisory lock;
 //! - `wrote_result(bytes)`: told after each result written (SQLite
-//!   checkpoints its WAL off the request path; nothing on PostgreSQL);
+//!   checkpoints its WAL off the request path; nothing on PostgreSQL), and
+//!   `close_checkpoints()`, which closes what those use;
 //! - `claim_job()` and `hold_callbacks()`: taking work (`FOR UPDATE SKIP
 //!   LOCKED` on PostgreSQL, one `BEGIN IMMEDIATE` transaction on SQLite).
 
@@ -387,6 +388,9 @@ macro_rules! storage_body {
 
             async fn close(&self) {
                 self.reader.close().await;
+                self.close_checkpoints().await;
+                // the writer last: SQLite's last connection checkpoints the
+                // WAL into the database and removes it
                 self.writer.close().await;
             }
 

@@ -96,6 +96,8 @@ impl PgStorage {
     /// The server checkpoints its own WAL.
     fn wrote_result(&self, _bytes: usize) {}
 
+    async fn close_checkpoints(&self) {}
+
     const BEGIN_WRITE: &'static str = "BEGIN";
     /// Under the queue's advisory lock, held until the transaction ends.
     const SERIALISE: Option<&'static str> = Some(QUEUE_LOCK);

@@ -135,6 +135,11 @@ impl SqliteStorage {
     ];
     const RESTORE_COMMIT: Option<&'static str> = Some(sql::SQLITE_RESTORE_COMMIT);
 
+    /// Closes the background checkpoints' connection (waiting for one running).
+    async fn close_checkpoints(&self) {
+        self.checkpoints.pool.close().await;
+    }
+
     /// Counts the bytes; past [`CHECKPOINT_BYTES`] starts a passive
     /// checkpoint on its own connection and task, unless one is running.
     /// A checkpoint that fails (the writer's own was running) is left to
@@ -294,6 +299,12 @@ mod tests {
             );
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
+        // and a clean close leaves no WAL beside the file (the checkpoints'
+        // connection closed before the writer, which closes last)
+        let wal = s.path().with_extension("sqlite3-wal");
+        assert!(wal.exists());
+        s.close().await;
+        assert!(!wal.exists(), "{} left after close", wal.display());
     }
 
     /// A relaxed write cut off half-way (its future dropped while its INSERT
