@@ -16,9 +16,9 @@ use portloc::jobs::{
 };
 use portloc::storage::{
     sha256_hex, BayPut, CallbackOutcome, CallbackStatus, CaptureDeletion, Clock, EncodedScan,
-    Idempotency, JobFilter, JobKind, JobStatus, Lease, ManualClock, NewBay, NewCapture, NewJob,
-    NewResult, PageRequest, PgStorage, PositionRecord, RetentionPolicy, SqliteStorage, Storage,
-    StorageError, StorageOptions,
+    Idempotency, JobFilter, JobKind, JobStatus, Lease, LeaseState, ManualClock, NewBay, NewCapture,
+    NewJob, NewResult, PageRequest, PgStorage, PositionRecord, RetentionPolicy, SqliteStorage,
+    Storage, StorageError, StorageOptions,
 };
 use serde_json::{json, Value};
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -672,10 +672,10 @@ async fn claim_and_complete_exactly_once(h: &Harness) {
     assert_eq!(c.job.id, id);
     assert!(!c.rescued && !c.exhausted);
     assert_eq!((c.job.status, c.job.attempts), (JobStatus::Running, 1));
-    assert_eq!(c.job.lease_owner.as_deref(), Some("worker-a"));
-    assert_eq!(c.job.lease_token.as_deref(), Some(c.lease_token.as_str()));
+    assert_eq!(c.job.lease.owner.as_deref(), Some("worker-a"));
+    assert_eq!(c.job.lease.token.as_deref(), Some(c.lease_token.as_str()));
     assert_eq!(c.job.started_at, Some(h.now()));
-    assert_eq!(c.job.lease_expires_at, Some(h.now() + LEASE));
+    assert_eq!(c.job.lease.expires_at, Some(h.now() + LEASE));
     assert!(
         h.storage.claim("worker-b", LEASE).await.unwrap().is_none(),
         "held by a lease"
@@ -740,7 +740,7 @@ async fn claim_and_complete_exactly_once(h: &Harness) {
     assert_eq!(done.status, JobStatus::Succeeded);
     assert_eq!(done.result, Some(result));
     assert_eq!(done.finished_at, Some(h.now()));
-    assert!(done.lease_token.is_none() && done.lease_expires_at.is_none());
+    assert!(done.lease.token.is_none() && done.lease.expires_at.is_none());
     assert!(h.storage.claim("worker-b", LEASE).await.unwrap().is_none());
 }
 
@@ -753,7 +753,7 @@ async fn expired_lease_is_rescued(h: &Harness) {
         .heartbeat(Lease::new(&id, &a.lease_token), LEASE)
         .await
         .unwrap());
-    assert_eq!(job(h, &id).await.lease_expires_at, Some(h.now() + LEASE));
+    assert_eq!(job(h, &id).await.lease.expires_at, Some(h.now() + LEASE));
     h.clock.advance(Duration::from_secs(29));
     assert!(
         h.storage.claim("b", LEASE).await.unwrap().is_none(),
@@ -765,7 +765,7 @@ async fn expired_lease_is_rescued(h: &Harness) {
     assert!(b.rescued && !b.exhausted);
     assert_ne!(b.lease_token, a.lease_token);
     assert_eq!((b.job.attempts, b.job.rescues), (2, 1));
-    assert_eq!(b.job.lease_owner.as_deref(), Some("b"));
+    assert_eq!(b.job.lease.owner.as_deref(), Some("b"));
 
     assert!(
         !h.storage
@@ -823,7 +823,7 @@ async fn retries_with_backoff_then_fails(h: &Harness) {
             assert_eq!(status, Some(JobStatus::Queued));
             let j = job(h, &id).await;
             assert_eq!((j.run_at, j.last_error), (retry_at, Some(error)));
-            assert!(j.finished_at.is_none() && j.lease_token.is_none());
+            assert!(j.finished_at.is_none() && j.lease.token.is_none());
             h.clock
                 .advance(Duration::from_secs(10 * u64::from(attempt)) - SECOND);
             assert!(
@@ -1157,7 +1157,7 @@ async fn release_gives_the_attempt_back(h: &Harness) {
         .unwrap());
     let j = job(h, &id).await;
     assert_eq!((j.status, j.attempts), (JobStatus::Queued, 0));
-    assert!(j.lease_token.is_none() && j.lease_owner.is_none() && j.lease_expires_at.is_none());
+    assert_eq!(j.lease, LeaseState::default());
     assert!(!h
         .storage
         .heartbeat(Lease::new(&id, &c.lease_token), LEASE)
@@ -2360,10 +2360,10 @@ async fn runner_heartbeats_the_lease(h: &Harness) {
         p.locator.started.load(Ordering::SeqCst) == 1
     })
     .await;
-    let first = job(h, &id).await.lease_expires_at.unwrap();
+    let first = job(h, &id).await.lease.expires_at.unwrap();
     h.clock.advance(Duration::from_secs(25));
     eventually("a heartbeat extends the lease", || async {
-        job(h, &id).await.lease_expires_at.unwrap() > first
+        job(h, &id).await.lease.expires_at.unwrap() > first
     })
     .await;
     h.clock.advance(Duration::from_secs(25));
@@ -2517,7 +2517,7 @@ async fn runner_releases_at_shutdown(h: &Harness) {
         (JobStatus::Queued, 0),
         "released without spending an attempt"
     );
-    assert!(j.lease_token.is_none());
+    assert!(j.lease.token.is_none());
     let w = job(h, &waiting).await;
     assert_eq!(
         (w.status, w.attempts),

@@ -48,7 +48,7 @@ pub fn job_json(job: &JobRecord) -> Value {
         "started_at": rfc3339(job.started_at),
         "finished_at": rfc3339(job.finished_at),
         "cancel_requested": job.cancel_requested,
-        "worker": job.lease_owner,
+        "worker": job.lease.owner,
         "positions": field("positions").unwrap_or_else(|| json!([])),
         "fused": field("fused").unwrap_or(Value::Null),
         "metrics": field("metrics").unwrap_or(Value::Null),

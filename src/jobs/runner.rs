@@ -395,7 +395,7 @@ impl Inner {
             match self.storage.get_job(&job.id).await {
                 Ok(Some(now))
                     if now.status != JobStatus::Running
-                        || now.lease_token.as_deref() != Some(token) =>
+                        || now.lease.token.as_deref() != Some(token) =>
                 {
                     return Outcome::LeaseLost;
                 }

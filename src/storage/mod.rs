@@ -336,9 +336,8 @@ pub struct JobRecord {
     pub finished_at: Option<OffsetDateTime>,
     /// The earliest time the job may be claimed (backoff after a failure).
     pub run_at: OffsetDateTime,
-    pub lease_owner: Option<String>,
-    pub lease_token: Option<String>,
-    pub lease_expires_at: Option<OffsetDateTime>,
+    /// Who holds the job, while it runs.
+    pub lease: LeaseState,
     /// The job's request body.
     pub request: serde_json::Value,
     /// The final result, `None` until the job has finished.
@@ -348,6 +347,18 @@ pub struct JobRecord {
     pub cancel_requested: bool,
     pub idempotency_key: Option<String>,
     pub callback: CallbackState,
+}
+
+/// A running job's lease: all three are set while a worker holds it, none
+/// once it is released or the job has finished.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct LeaseState {
+    /// The worker that holds it.
+    pub owner: Option<String>,
+    /// The token its writes must show ([`Lease`]).
+    pub token: Option<String>,
+    /// When it lapses unless heartbeated; past it, another worker may rescue the job.
+    pub expires_at: Option<OffsetDateTime>,
 }
 
 /// A job's callback bookkeeping.

@@ -155,13 +155,15 @@ pub(crate) fn job(row: &dyn Columns) -> Result<JobRecord> {
         url = "callback_url", status = "callback_status", attempts = "callback_attempts",
         last_error = "callback_last_error", next_at = "callback_next_at_us"
     });
+    let lease = record!(row, LeaseState {
+        owner = "lease_owner", token = "lease_token", expires_at = "lease_expires_at_us"
+    });
     Ok(record!(row, JobRecord {
         id, status, kind, calibration_bay, attempts, max_attempts, rescues,
         created_at = "created_at_us", started_at = "started_at_us",
-        finished_at = "finished_at_us", run_at = "run_at_us", lease_owner, lease_token,
-        lease_expires_at = "lease_expires_at_us", request, result, last_error,
+        finished_at = "finished_at_us", run_at = "run_at_us", request, result, last_error,
         cancel_requested, idempotency_key;
-        callback: callback
+        lease: lease, callback: callback
     }))
 }
 
