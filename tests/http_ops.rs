@@ -139,10 +139,20 @@ async fn metrics_count_requests_and_locate_outcomes() {
     ] {
         assert!(text.contains(want), "/metrics lacks {want}:\n{text}");
     }
-    // where the inline locates' time went, stage by stage: two locates each
+    // where the inline locates' time went, stage by stage: these two locates
+    // each (the recorder is the test binary's, shared with the other tests
+    // running beside this one, so at least two)
     for stage in ["read", "wait", "decode", "engine", "encode", "record"] {
-        let want = format!("portloc_locate_stage_seconds_count{{stage=\"{stage}\"}} 2");
-        assert!(text.contains(&want), "/metrics lacks {want}:\n{text}");
+        let key = format!("portloc_locate_stage_seconds_count{{stage=\"{stage}\"}} ");
+        let count: u64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(&key))
+            .and_then(|n| n.trim().parse().ok())
+            .unwrap_or_else(|| panic!("/metrics lacks {key}:\n{text}"));
+        assert!(
+            count >= 2,
+            "{key}{count}: fewer than this test's two locates"
+        );
     }
     let info: Value = app
         .client
