@@ -6,7 +6,8 @@
 //! multi-statement writes run in `BEGIN IMMEDIATE` transactions, which take
 //! the write lock up front (and so also serialise with any other process that
 //! opens the file). Reads use a separate pool of read-only connections,
-//! which WAL lets run beside the writer.
+//! which WAL lets run beside the writer, and the WAL's background
+//! checkpoints one more connection of their own ([`CHECKPOINT_BYTES`]).
 
 use super::body::storage_body;
 use super::sql;
