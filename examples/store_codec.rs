@@ -77,7 +77,7 @@ fn record(
         .enable_all()
         .build()
         .unwrap();
-    let dir = tempfile_dir();
+    let dir = tempfile::tempdir().expect("a temporary directory");
     let mut values = Vec::with_capacity(rounds);
     let mut put = [Vec::with_capacity(rounds), Vec::with_capacity(rounds)];
     for (k, fsync) in [false, true].into_iter().enumerate() {
@@ -87,7 +87,7 @@ fn record(
         };
         let storage = rt
             .block_on(SqliteStorage::open_with(
-                dir.join(format!("fsync-{fsync}")),
+                dir.path().join(format!("fsync-{fsync}")),
                 opts,
             ))
             .expect("open the storage");
@@ -115,14 +115,6 @@ fn record(
             put[k].push(t.elapsed().as_secs_f64() * 1e6);
         }
     }
-    let _ = std::fs::remove_dir_all(&dir);
     let [relaxed, fsync] = put;
     (median_us(values), median_us(relaxed), median_us(fsync))
-}
-
-/// A fresh directory under the system's temporary one.
-fn tempfile_dir() -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("portloc-store-codec-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
 }

@@ -350,6 +350,16 @@ impl Browser {
     /// Polls `script` (a function body) until it returns something other
     /// than null or false; on the deadline saves a screenshot and fails
     /// with what the page shows.
+    /// Waits for job `id`'s row in the jobs list to match `attrs` (CSS
+    /// attribute selectors), then gives its text.
+    async fn job_row(&self, id: &str, attrs: &str, what: &str) -> String {
+        let script = format!(
+            "return !!document.querySelector('#jobs tr[data-id=\"' + arguments[0] + '\"]{attrs}');"
+        );
+        self.wait_for(what, &script, json!([id])).await;
+        self.text(&format!("#jobs tr[data-id=\"{id}\"]")).await
+    }
+
     async fn wait_for(&self, what: &str, script: &str, args: Value) -> Value {
         let deadline = Instant::now() + WAIT;
         loop {
@@ -644,13 +654,13 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
     );
 
     // --- the job: listed with its status, its plot shows the fused centre
-    b.wait_for(
-        "the job to succeed in the list",
-        "return !!document.querySelector('#jobs tr[data-id=\"' + arguments[0] + '\"][data-status=\"succeeded\"]');",
-        json!([job_id]),
-    )
-    .await;
-    let row = b.text(&format!("#jobs tr[data-id=\"{job_id}\"]")).await;
+    let row = b
+        .job_row(
+            &job_id,
+            "[data-status=\"succeeded\"]",
+            "the job to succeed in the list",
+        )
+        .await;
     assert!(
         row.contains("3/3") && row.contains("SUCCEEDED"),
         "job row: {row}"
@@ -721,13 +731,13 @@ async fn console_locates_a_stored_capture_and_shows_the_plot_and_the_banner() {
         "bay row: {row}"
     );
     // the run is in the jobs list too, named as a calibration of its bay
-    b.wait_for(
-        "the calibration run in the jobs list",
-        "return !!document.querySelector('#jobs tr[data-id=\"' + arguments[0] + '\"][data-job-kind=\"calibration\"]');",
-        json!([cal_id]),
-    )
-    .await;
-    let job_row = b.text(&format!("#jobs tr[data-id=\"{cal_id}\"]")).await;
+    let job_row = b
+        .job_row(
+            &cal_id,
+            "[data-job-kind=\"calibration\"]",
+            "the calibration run in the jobs list",
+        )
+        .await;
     assert!(
         job_row.contains("calibration of bay-4"),
         "job row: {job_row}"
