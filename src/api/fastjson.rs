@@ -267,36 +267,38 @@ impl<'a> Parser<'a> {
     /// another from `split` to the array's end. `None` if either fails.
     fn layers_split(&mut self, split: usize) -> Option<Vec<LayerDto>> {
         let b = self.b;
-        let (head, tail) = std::thread::scope(|sc| {
-            // a thread the system cannot give is a bail, not a panic
-            let tail = std::thread::Builder::new().spawn_scoped(sc, move || {
+        // the second half on a thread of rayon's pool, which stays: no
+        // thread is made (and its stack mapped) per request
+        let mut tail = None;
+        let head = rayon::in_place_scope(|sc| {
+            let tail = &mut tail;
+            sc.spawn(move |_| {
                 let mut q = Parser { b, i: split };
                 let mut out = Vec::new();
-                loop {
-                    out.push(q.layer()?);
-                    if !q.more(b']')? {
-                        return Some((out, q.i));
+                *tail = loop {
+                    let Some(layer) = q.layer() else {
+                        break None;
+                    };
+                    out.push(layer);
+                    match q.more(b']') {
+                        Some(true) => {}
+                        Some(false) => break Some((out, q.i)),
+                        None => break None,
                     }
-                }
+                };
             });
-            let Ok(tail) = tail else {
-                return (None, None);
-            };
-            let head = (|| {
-                self.eat(b'[')?;
-                let mut out = Vec::new();
-                loop {
-                    out.push(self.layer()?);
-                    self.eat(b',')?;
-                    self.ws();
-                    match self.i.cmp(&split) {
-                        std::cmp::Ordering::Less => {}
-                        std::cmp::Ordering::Equal => return Some(out),
-                        std::cmp::Ordering::Greater => return None,
-                    }
+            self.eat(b'[')?;
+            let mut out = Vec::new();
+            loop {
+                out.push(self.layer()?);
+                self.eat(b',')?;
+                self.ws();
+                match self.i.cmp(&split) {
+                    std::cmp::Ordering::Less => {}
+                    std::cmp::Ordering::Equal => return Some(out),
+                    std::cmp::Ordering::Greater => return None,
                 }
-            })();
-            (head, tail.join().ok().flatten())
+            }
         });
         let (mut out, (rest, end)) = (head?, tail?);
         out.extend(rest);
