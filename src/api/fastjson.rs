@@ -88,6 +88,21 @@ fn split_point(b: &[u8], start: usize) -> Option<usize> {
     None
 }
 
+/// The threads that read a long array's second half, one per core, made
+/// on first use. A pool the system cannot give is `None`: the array is then
+/// read by one thread (a bail of the split, not a panic).
+fn tail_pool() -> Option<&'static rayon::ThreadPool> {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get()))
+            .thread_name(|k| format!("portloc-json-{k}"))
+            .build()
+            .ok()
+    })
+    .as_ref()
+}
+
 /// `bytes` with `span` replaced by `[]`.
 pub fn splice_empty(bytes: &[u8], span: std::ops::Range<usize>) -> Vec<u8> {
     let mut out = Vec::with_capacity(bytes.len() - span.len() + 2);
@@ -267,10 +282,11 @@ impl<'a> Parser<'a> {
     /// another from `split` to the array's end. `None` if either fails.
     fn layers_split(&mut self, split: usize) -> Option<Vec<LayerDto>> {
         let b = self.b;
-        // the second half on a thread of rayon's pool, which stays: no
-        // thread is made (and its stack mapped) per request
+        // the second half on a thread of a pool that stays: no thread is
+        // made (and its stack mapped) per request
+        let pool = tail_pool()?;
         let mut tail = None;
-        let head = rayon::in_place_scope(|sc| {
+        let head = pool.in_place_scope(|sc| {
             let tail = &mut tail;
             sc.spawn(move |_| {
                 let mut q = Parser { b, i: split };
