@@ -56,6 +56,8 @@ fn throughput(body: &[u8], threads: usize, per_thread: usize) -> f64 {
 }
 
 fn main() {
+    // the server's allocator settings, so that both sides run under the same
+    portloc::malloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let path = args
         .first()

@@ -11,6 +11,7 @@ pub mod engine;
 pub mod formats;
 pub mod http;
 pub mod jobs;
+pub mod malloc;
 pub mod modbus;
 pub mod plot;
 pub mod problem;

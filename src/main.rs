@@ -163,7 +163,7 @@ async fn shutdown_signal() {
 }
 
 fn serve(a: ServeArgs) -> ExitCode {
-    keep_freed_memory();
+    portloc::malloc::keep_freed_memory();
     let overrides = portloc::config_file::Overrides {
         addr: a.addr,
         data_dir: a.data_dir,
@@ -417,31 +417,6 @@ fn simulate_summary(
         t.seed
     )
 }
-
-/// glibc's allocator keeps what a locate frees for the next one. A locate
-/// allocates and frees a few MB (the body, its sample arrays, the grids):
-/// by default each such block above glibc's mmap threshold (128 KiB at
-/// first, raised as big blocks are freed) is a fresh mapping, and a freed
-/// heap top above 128 KiB goes back to the kernel, so the next request
-/// faults the same pages in again (about 0.3 ms of a paper capture's
-/// locate, most of it in reading the body). Blocks up to 32 MiB now come
-/// from the heap, and up to 128 MiB of freed heap is kept: the server's
-/// resident memory stays near its high-water mark instead (bench/run
-/// reports it under 16 clients).
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn keep_freed_memory() {
-    const MMAP_THRESHOLD: i32 = 32 << 20; // glibc's largest on 64-bit
-    const TRIM_THRESHOLD: i32 = 128 << 20;
-    // SAFETY: mallopt only sets the allocator's parameters; it is called
-    // before the runtime starts any other thread.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
-    }
-}
-
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn keep_freed_memory() {}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
