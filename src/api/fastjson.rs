@@ -412,6 +412,44 @@ impl<'a> Parser<'a> {
     /// One number in JSON's grammar: `-?(0|[1-9][0-9]*)(.[0-9]+)?([eE][+-]?[0-9]+)?`.
     #[inline]
     fn number(&mut self) -> Option<f64> {
+        if let Some(v) = self.short_decimal() {
+            return Some(v);
+        }
+        self.any_number()
+    }
+
+    /// The sensor's usual number, `I.F` with 1–7 digits in each part, no
+    /// sign and no exponent (`354.609375`, `1097.25`), from two eight-byte
+    /// words and no loop; `None` (nothing read) for any other form, which
+    /// [`Self::any_number`] then reads. The value is the one `any_number`
+    /// gives: the same mantissa (at most 14 digits, below 2^53) and the same
+    /// one division by a power of ten (at most 7).
+    #[inline]
+    fn short_decimal(&mut self) -> Option<f64> {
+        let b = self.b;
+        let i = self.i;
+        let w = b.get(i..i + 16)?;
+        let lo = u64::from_le_bytes(w[..8].try_into().expect("eight bytes"));
+        let int_len = digit_run(lo);
+        // 1-7 integer digits, no leading zero (a lone 0 is fine), then '.'
+        if int_len == 0 || int_len == 8 || (int_len > 1 && w[0] == b'0') || w[int_len] != b'.' {
+            return None;
+        }
+        let f = int_len + 1; // at most 8: the fraction's word is within the 16 bytes
+        let hi = u64::from_le_bytes(w[f..f + 8].try_into().expect("eight bytes"));
+        let frac_len = digit_run(hi);
+        if frac_len == 0 || frac_len == 8 || matches!(w[f + frac_len], b'e' | b'E') {
+            return None;
+        }
+        let int = eight_digits(top_digits(lo, int_len));
+        let frac = eight_digits(top_digits(hi, frac_len));
+        let m = int * POW10_U64[frac_len] + frac;
+        self.i = i + f + frac_len;
+        Some(m as f64 / POW10[frac_len])
+    }
+
+    /// [`Self::number`] of any form.
+    fn any_number(&mut self) -> Option<f64> {
         let b = self.b;
         let start = self.i;
         let mut i = start;
@@ -488,36 +526,15 @@ impl<'a> Parser<'a> {
 /// into the next one in the `+ 6`; only the run itself is read.
 #[inline]
 fn digits(b: &[u8], mut i: usize, m: &mut u64) -> usize {
-    const ZEROS: u64 = 0x3030_3030_3030_3030;
-    const POW10_U64: [u64; 9] = [
-        1,
-        10,
-        100,
-        1_000,
-        10_000,
-        100_000,
-        1_000_000,
-        10_000_000,
-        100_000_000,
-    ];
     while let Some(w) = b.get(i..i + 8) {
         let v = u64::from_le_bytes(w.try_into().expect("eight bytes"));
-        let hi = v & 0xF0F0_F0F0_F0F0_F0F0;
-        let hi6 = (v.wrapping_add(0x0606_0606_0606_0606) & 0xF0F0_F0F0_F0F0_F0F0) >> 4;
-        // a digit's byte is 0x33 here: 0x3_ and, 6 higher, still 0x3_
-        let n = ((hi | hi6) ^ 0x3333_3333_3333_3333).trailing_zeros() as usize / 8;
+        let n = digit_run(v);
         if n == 0 {
             return i;
         }
-        // the n digits to the top, '0's below them
-        let padded = if n == 8 {
-            v
-        } else {
-            (v << (8 * (8 - n))) | (ZEROS >> (8 * n))
-        };
         *m = m
             .wrapping_mul(POW10_U64[n])
-            .wrapping_add(eight_digits(padded));
+            .wrapping_add(eight_digits(top_digits(v, n)));
         i += n;
         if n < 8 {
             return i;
@@ -528,6 +545,41 @@ fn digits(b: &[u8], mut i: usize, m: &mut u64) -> usize {
         i += 1;
     }
     i
+}
+
+/// 10^0 ..= 10^8.
+const POW10_U64: [u64; 9] = [
+    1,
+    10,
+    100,
+    1_000,
+    10_000,
+    100_000,
+    1_000_000,
+    10_000_000,
+    100_000_000,
+];
+
+/// How many of the eight bytes of `v` (the first in the lowest byte) are
+/// ASCII digits before the first that is not, by a mask: no branch per byte.
+#[inline]
+fn digit_run(v: u64) -> usize {
+    let hi = v & 0xF0F0_F0F0_F0F0_F0F0;
+    let hi6 = (v.wrapping_add(0x0606_0606_0606_0606) & 0xF0F0_F0F0_F0F0_F0F0) >> 4;
+    // a digit's byte is 0x33 here: 0x3_ and, 6 higher, still 0x3_
+    ((hi | hi6) ^ 0x3333_3333_3333_3333).trailing_zeros() as usize / 8
+}
+
+/// The first `n` bytes of `v` (digits, `n` in 1..=8) moved to its top, and
+/// '0's below them: eight digits of the same value for [`eight_digits`].
+#[inline]
+fn top_digits(v: u64, n: usize) -> u64 {
+    const ZEROS: u64 = 0x3030_3030_3030_3030;
+    if n == 8 {
+        v
+    } else {
+        (v << (8 * (8 - n))) | (ZEROS >> (8 * n))
+    }
 }
 
 /// The value of eight ASCII digits, the first in the lowest byte.
@@ -611,6 +663,56 @@ mod tests {
             let want: f64 = s.parse().unwrap();
             assert_eq!(num(&s).map(f64::to_bits), Some(want.to_bits()), "{s}");
         }
+    }
+
+    /// `short_decimal` takes only what `any_number` reads, to the same bits
+    /// and the same end, over every length of both parts, leading zeros,
+    /// an exponent or a sign after or before, and what follows.
+    #[test]
+    fn the_short_path_reads_what_the_long_one_does() {
+        let mut taken = 0;
+        for int_len in 1..=9usize {
+            for frac_len in 0..=9usize {
+                for lead in ["", "-", "0"] {
+                    for tail in [
+                        ",0000000000000000",
+                        "]",
+                        "e5,00000000000000",
+                        "E-2]0000000000000",
+                        "x",
+                        "",
+                        ".5,00000000000000",
+                    ] {
+                        let int: String = (0..int_len)
+                            .map(|k| char::from(b'0' + ((k * 7 + 1) % 10) as u8))
+                            .collect();
+                        let frac: String = (0..frac_len)
+                            .map(|k| char::from(b'0' + ((k * 3 + 9) % 10) as u8))
+                            .collect();
+                        let dot = if frac_len > 0 { "." } else { "" };
+                        let text = format!("{lead}{int}{dot}{frac}{tail}");
+                        let b = text.as_bytes();
+                        let mut long = Parser { b, i: 0 };
+                        let want = long.any_number();
+                        let mut short = Parser { b, i: 0 };
+                        match short.short_decimal() {
+                            Some(v) => {
+                                taken += 1;
+                                assert_eq!(Some(v.to_bits()), want.map(f64::to_bits), "{text}");
+                                assert_eq!(short.i, long.i, "{text}");
+                            }
+                            None => assert_eq!(short.i, 0, "{text}: read and refused"),
+                        }
+                    }
+                }
+            }
+        }
+        // taken: no sign or leading zero, 1-7 digits on each side (49), then
+        // ",0…" or ".5,0…" (16 bytes to read, no exponent): 98; "]" or "x"
+        // only after 7 and 7 digits (the 16 bytes reached): 2; and 1-7
+        // integer digits with no fraction of their own before ".5,0…",
+        // which is then the fraction: 7
+        assert_eq!(taken, 107, "how many the short path took");
     }
 
     #[test]
