@@ -5,7 +5,10 @@
 //! study of tests/engine_calibration.rs; about 80 s in release), prints the
 //! tables per range band, and
 //! with `--svg` draws confidence against hit rate per bin, with the counts,
-//! for the tolerances 0.5, 1 and 2 mm.
+//! for the tolerances 0.5, 1 and 2 mm. `--dump` prints one line per located
+//! scene; `--probes` turns on the wall returns' bound (FitParams), and the
+//! other flags (below) set the edge and wall-return models, for tuning on
+//! seeds 1000..4000.
 
 use portloc::engine::metrics::ReliabilityBin;
 use portloc::engine::study::{self, TOLERANCES_MM};
@@ -85,7 +88,9 @@ fn main() {
         .iter()
         .position(|a| a == "--svg")
         .and_then(|i| args.get(i + 1).cloned());
-    // tuning: --footprint F sets the footprint sigma fraction
+    // tuning: --footprint F sets the footprint sigma fraction (--footprint-open
+    // where the hole is read from missing returns); --probe-depth,
+    // --probe-depth-open and --probe-soft the wall returns' model
     let value_of = |flag: &str| -> Option<f64> {
         let i = args.iter().position(|a| a == flag)?;
         args.get(i + 1)?.parse().ok()
@@ -94,10 +99,31 @@ fn main() {
     if let Some(f) = value_of("--footprint") {
         params.footprint_sigma_fraction = f;
     }
-    let flag_values: Vec<usize> = ["--svg", "--footprint"]
-        .iter()
-        .filter_map(|f| args.iter().position(|a| a == f).map(|i| i + 1))
-        .collect();
+    if let Some(f) = value_of("--footprint-open") {
+        params.footprint_sigma_fraction_open = f;
+    }
+    // --probes: the wall returns of layers without edges bound the circle
+    params.wall_return_probes = args.iter().any(|a| a == "--probes");
+    if let Some(f) = value_of("--probe-depth") {
+        params.probe_depth_fraction = f;
+    }
+    if let Some(f) = value_of("--probe-depth-open") {
+        params.probe_depth_fraction_open = f;
+    }
+    if let Some(f) = value_of("--probe-soft") {
+        params.probe_softness_fraction = f;
+    }
+    let flag_values: Vec<usize> = [
+        "--svg",
+        "--footprint",
+        "--footprint-open",
+        "--probe-depth",
+        "--probe-depth-open",
+        "--probe-soft",
+    ]
+    .iter()
+    .filter_map(|f| args.iter().position(|a| a == f).map(|i| i + 1))
+    .collect();
     let nums: Vec<u64> = args
         .iter()
         .enumerate()
@@ -108,6 +134,17 @@ fn main() {
     let count = nums.get(1).copied().unwrap_or(5000);
     let records = study::run_with(first..first + count, &params);
     print!("{}", study::report(&records));
+    if args.iter().any(|a| a == "--dump") {
+        // one line per located scene: seed range behind rotations error conf(0.5, 1, 2) nse(x, y, z)
+        for r in &records {
+            if let (Ok((e, c)), Some(n)) = (&r.outcome, r.normalised_sq_error) {
+                println!(
+                    "dump {} {:.1} {} {} {e:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4}",
+                    r.seed, r.range_mm, r.behind, r.rotations, c[0], c[1], c[2], n[0], n[1], n[2]
+                );
+            }
+        }
+    }
     if let Some(path) = svg_out {
         let all: Vec<&study::Record> = records.iter().collect();
         let s = study::summary(&all);

@@ -202,7 +202,10 @@ fn envelope_study() {
     // band took for wall (edges.rs: close_behind_split). Not met: one
     // remains, seed 10377 (nothing behind, 776 mm, 2 rotations: 5.10 mm, a
     // 2.2-sigma error in height at confidence 0.545), where the answers' own
-    // covariances expect 1.0 (sigma 1.0). Held here at that one.
+    // covariances expect 1.0 (sigma 1.0). Held here at that one. The bound
+    // from the wall returns of layers without edges
+    // (FitParams::wall_return_probes) makes it 0 (10377: 3.02 mm), but takes
+    // the confident misses at 0.5 mm above 5 %, and is off (README, accuracy).
     let (expected, sd) = s.confident_far_expected;
     let located = s.n - s.refused;
     println!(

@@ -28,6 +28,8 @@ pub struct Record {
     pub range_mm: f64,
     pub radius_mm: f64,
     pub rotations: usize,
+    /// A surface behind the port (else the hole is read from missing returns).
+    pub behind: bool,
     /// The 3D error (mm) and the confidence at each of [`TOLERANCES_MM`],
     /// or why no port was found.
     pub outcome: Result<(f64, [f64; 3]), String>,
@@ -93,6 +95,7 @@ pub fn run_with(seeds: Range<u64>, params: &FitParams) -> Vec<Record> {
                 range_mm: e.range_mm,
                 radius_mm: truth.radius_mm,
                 rotations: e.scene.rotations_per_layer,
+                behind: e.scene.behind_mm.is_some(),
                 outcome,
                 normalised_sq_error: nse,
                 p_beyond_5mm: beyond,
@@ -121,6 +124,9 @@ pub struct Summary {
     pub reliability: Vec<(Vec<ReliabilityBin>, f64)>,
     /// Per tolerance: answers with confidence >= 0.9, and how many missed.
     pub confident: Vec<(usize, usize)>,
+    /// Per tolerance: how many of those misses the answers' own
+    /// confidences expect (the sum of 1 - confidence).
+    pub confident_expected: Vec<f64>,
     /// Answers with confidence >= 0.5 at 2 mm whose error exceeds 5 mm.
     pub confident_far_misses: usize,
     /// How many of those the answers' own covariances expect, and the
@@ -144,8 +150,18 @@ pub fn summary(records: &[&Record]) -> Summary {
             (c.len(), c.iter().filter(|x| !x.1).count())
         })
         .collect();
+    let confident_expected = (0..TOLERANCES_MM.len())
+        .map(|t| {
+            pairs(records, t)
+                .iter()
+                .filter(|x| x.0 >= 0.9)
+                .map(|x| 1.0 - x.0)
+                .sum()
+        })
+        .collect();
     Summary {
         n: records.len(),
+        confident_expected,
         refused: records.iter().filter(|r| r.outcome.is_err()).count(),
         median_error_mm: errs.get(errs.len() / 2).copied().unwrap_or(f64::NAN),
         max_error_mm: errs.last().copied().unwrap_or(f64::NAN),
@@ -212,7 +228,34 @@ pub fn report(records: &[Record]) -> String {
             s.confident[2].0,
         );
     }
-    for (name, rs) in &groups {
+    let all = summary(&records.iter().collect::<Vec<_>>());
+    let far: Vec<&Record> = records.iter().filter(|r| r.range_mm >= 500.0).collect();
+    let _ = writeln!(
+        out,
+        "errors above 5 mm with confidence >= 0.5 at 2 mm: {} ({:.1} expected, sigma {:.1}); median 3D error at ranges >= 500 mm: {:.3} mm over {}",
+        all.confident_far_misses,
+        all.confident_far_expected.0,
+        all.confident_far_expected.1,
+        summary(&far).median_error_mm,
+        far.len()
+    );
+    let _ = writeln!(
+        out,
+        "misses among confidence >= 0.9 at 0.5 / 1 / 2 mm: {} / {} / {}, their confidences expect {:.1} / {:.1} / {:.1}",
+        all.confident[0].1,
+        all.confident[1].1,
+        all.confident[2].1,
+        all.confident_expected[0],
+        all.confident_expected[1],
+        all.confident_expected[2]
+    );
+    let behind: Vec<&Record> = records.iter().filter(|r| r.behind).collect();
+    let open: Vec<&Record> = records.iter().filter(|r| !r.behind).collect();
+    let by_surface = [
+        ("a surface behind".to_string(), behind),
+        ("nothing behind".to_string(), open),
+    ];
+    for (name, rs) in groups.iter().chain(&by_surface) {
         let v: Vec<[f64; 3]> = rs.iter().filter_map(|r| r.normalised_sq_error).collect();
         let m = |i: usize| v.iter().map(|x| x[i]).sum::<f64>() / v.len().max(1) as f64;
         let _ = writeln!(

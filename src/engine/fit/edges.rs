@@ -21,6 +21,8 @@ pub(super) enum Class {
 
 struct RowEdges {
     z: f64,
+    /// the hole was read from missing returns (nothing behind the port)
+    open: bool,
     left: Option<(f64, f64)>,
     right: Option<(f64, f64)>,
 }
@@ -200,6 +202,18 @@ pub(super) fn close_behind_split(
     (behind < 2.0 * f.band).then_some(0.5 * behind)
 }
 
+/// A candidate's edges: the fit points, how many layers gave any, and the
+/// wall returns of the layers that gave none (`probes`, (wall coordinate,
+/// height)): the port cannot cover a beam's whole footprint where the wall
+/// answered (circle.rs, `apply_probes`).
+pub(super) struct Edges {
+    pub(super) points: Vec<FitPoint>,
+    pub(super) rows_with_edges: usize,
+    pub(super) probes: Vec<(f64, f64)>,
+    /// most layers with edges read the hole from missing returns
+    pub(super) open: bool,
+}
+
 /// The edge points of a candidate: per layer (the candidate's rows and one
 /// either side) the left and right edge along the wall, as fit points in
 /// (wall coordinate, height); and how many layers gave any.
@@ -210,7 +224,7 @@ pub(super) fn edge_points(
     comp: &Component,
     f: &Frame,
     p: &FitParams,
-) -> Result<(Vec<FitPoint>, usize), NotFound> {
+) -> Result<Edges, NotFound> {
     let (wall, band, jump) = (f.wall, f.band, f.jump);
     let lo = comp.row_lo.saturating_sub(1);
     let hi = (comp.row_hi + 1).min(rows.len() - 1);
@@ -255,6 +269,8 @@ pub(super) fn edge_points(
     }
     let mut edges: Vec<RowEdges> = Vec::new();
     let (mut scratch, mut seq, mut holes) = (Vec::new(), Vec::new(), Vec::new());
+    let mut probes = Vec::new();
+    let probe_half = 2.0 * s_half;
     for (k, v) in by_row.iter_mut().enumerate() {
         let z = rows[lo + k].0;
         // the stable sort's order: sorted on (s, place), a total order
@@ -286,31 +302,42 @@ pub(super) fn edge_points(
         );
         // One hole sample is enough for a layer's edges: at 800 mm a small
         // port spans about one beam step of a single rotation.
-        if holes.is_empty() || (walls_in_core > 4 * holes.len()) {
-            edges.push(RowEdges {
-                z,
-                left: None,
-                right: None,
-            });
-            continue;
+        let (left, right) = if holes.is_empty() || (walls_in_core > 4 * holes.len()) {
+            (None, None)
+        } else {
+            let mid = median(&mut holes);
+            // `seq` is sorted by s: the samples at or before the middle are a
+            // prefix of it, those at or after it a suffix
+            let left = &seq[..seq.partition_point(|x| x.0 <= mid)];
+            let right = &seq[seq.partition_point(|x| x.0 < mid)..];
+            (best_split(left, true), best_split(right, false))
+        };
+        // a layer without edges: its wall returns bound the circle
+        if p.wall_return_probes && left.is_none() && right.is_none() {
+            probes.extend(
+                seq.iter()
+                    .filter(|x| x.1 == Class::Wall && (x.0 - s_center).abs() <= probe_half)
+                    .map(|x| (x.0, z)),
+            );
         }
-        let mid = median(&mut holes);
-        // `seq` is sorted by s: the samples at or before the middle are a
-        // prefix of it, those at or after it a suffix
-        let left = &seq[..seq.partition_point(|x| x.0 <= mid)];
-        let right = &seq[seq.partition_point(|x| x.0 < mid)..];
         edges.push(RowEdges {
             z,
-            left: best_split(left, true),
-            right: best_split(right, false),
+            open: drop_is_hole,
+            left,
+            right,
         });
     }
     // the beam's footprint at the wall: the edge lies somewhere within it
-    let footprint =
-        wall.dist * (p.beam_divergence_deg.to_radians() / 2.0).tan() * p.footprint_sigma_fraction;
+    let half_footprint = wall.half_footprint(p.beam_divergence_deg);
     let mut points = Vec::new();
     let mut rows_with_edges = 0;
     for e in &edges {
+        let fraction = if e.open {
+            p.footprint_sigma_fraction_open
+        } else {
+            p.footprint_sigma_fraction
+        };
+        let footprint = half_footprint * fraction;
         let mut any = false;
         for (s, sd) in [e.left, e.right].into_iter().flatten() {
             points.push(FitPoint {
@@ -328,11 +355,21 @@ pub(super) fn edge_points(
             "edges in only {rows_with_edges} layers"
         )));
     }
-    Ok((points, rows_with_edges))
+    let open_rows = edges
+        .iter()
+        .filter(|e| e.open && (e.left.is_some() || e.right.is_some()))
+        .count();
+    Ok(Edges {
+        points,
+        rows_with_edges,
+        probes,
+        open: 2 * open_rows >= rows_with_edges,
+    })
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::grid::Near;
     use super::*;
     use Class::{Hole, Ignore, Wall as W};
 
@@ -375,59 +412,103 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_surface_close_behind_moves_the_split_to_the_midpoint() {
-        use super::super::grid::Near;
-        let wall = super::super::wall::Wall {
-            foot_angle: 0.0,
-            dist: 700.0,
-            sigma: 2.0,
-            var_angle: 0.0,
-            var_dist: 0.0,
-            inliers: 100,
-        };
-        let comp = Component {
+    const WALL: super::super::wall::Wall = super::super::wall::Wall {
+        foot_angle: 0.0,
+        dist: 700.0,
+        sigma: 2.0,
+        var_angle: 0.0,
+        var_dist: 0.0,
+        inliers: 100,
+    };
+
+    fn component() -> Component {
+        Component {
             cells: vec![],
             row_lo: 2,
             row_hi: 8,
             center_deg: 0.0,
             half_span_deg: 1.5,
-        };
-        let frame = Frame {
-            wall: &wall,
+        }
+    }
+
+    fn frame() -> Frame<'static> {
+        Frame {
+            wall: &WALL,
             c_theta: 0.0,
             half: 1.5f64.to_radians(),
             band: 8.0,
             jump: 12.0,
-        };
-        // rows 0..=10, a sample every 0.25° over ±3°; inside the port's span
-        // the returns come from `behind` mm beyond the wall (a ±1.5 mm
-        // pattern of noise), outside from the wall
-        let scene = |behind: Option<f64>| {
-            let mut near = Vec::new();
-            let mut wall_range = Vec::new();
-            for row in 0..=10 {
-                for k in -12i32..=12 {
-                    let theta = (f64::from(k) * 0.25).to_radians();
-                    let rw = wall.range_at(theta);
-                    let inside = (3..=7).contains(&row) && k.abs() <= 5;
-                    let noise = [-1.5, 0.0, 1.5][(k + 12) as usize % 3];
-                    let range = if inside {
-                        behind.map(|b| rw + b + noise)
-                    } else {
-                        Some(rw + noise)
-                    };
-                    near.push(Near {
-                        theta,
-                        sc: theta.sin_cos(),
-                        range,
-                        row,
-                    });
-                    wall_range.push(rw);
-                }
+        }
+    }
+
+    /// Rows 0..=10, a sample every 0.25° over ±3°; inside the port's span
+    /// (rows 3..=7, ±1.25°) the returns come from `behind` mm beyond the
+    /// wall (a ±1.5 mm pattern of noise; `None`: no return), outside from
+    /// the wall.
+    fn scene(behind: Option<f64>) -> (Vec<Near>, Vec<f64>) {
+        let mut near = Vec::new();
+        let mut wall_range = Vec::new();
+        for row in 0..=10 {
+            for k in -12i32..=12 {
+                let theta = (f64::from(k) * 0.25).to_radians();
+                let rw = WALL.range_at(theta);
+                let inside = (3..=7).contains(&row) && k.abs() <= 5;
+                let noise = [-1.5, 0.0, 1.5][(k + 12) as usize % 3];
+                let range = if inside {
+                    behind.map(|b| rw + b + noise)
+                } else {
+                    Some(rw + noise)
+                };
+                near.push(Near {
+                    theta,
+                    sc: theta.sin_cos(),
+                    range,
+                    row,
+                });
+                wall_range.push(rw);
             }
-            (near, wall_range)
+        }
+        (near, wall_range)
+    }
+
+    #[test]
+    fn layers_without_edges_give_their_wall_returns_as_probes() {
+        let rows: Vec<(f64, Vec<usize>)> = (0..=10)
+            .map(|r| (100.0 + 2.0 * r as f64, vec![r]))
+            .collect();
+        let (comp, f) = (component(), frame());
+        let on = FitParams {
+            wall_return_probes: true,
+            ..FitParams::default()
         };
+        for behind in [None, Some(60.0)] {
+            let (near, wr) = scene(behind);
+            // off (the default): no probes are gathered
+            let off = edge_points(&near, &wr, &rows, &comp, &f, &FitParams::default()).unwrap();
+            assert!(off.probes.is_empty());
+            let e = edge_points(&near, &wr, &rows, &comp, &f, &on).unwrap();
+            assert_eq!(e.points.len(), off.points.len());
+            // edges in the port's rows 3..=7, probes from the others the
+            // candidate reaches (its rows 2..=8 and one either side)
+            assert_eq!(e.rows_with_edges, 5);
+            let mut zs: Vec<f64> = e.probes.iter().map(|p| p.1).collect();
+            zs.dedup();
+            assert_eq!(zs, [102.0, 104.0, 116.0, 118.0], "{behind:?}");
+            // every sample of those rows within twice the core is a probe
+            let s_half = WALL.dist * (f.half + 1f64.to_radians()).tan();
+            let per_row = near
+                .iter()
+                .filter(|n| n.row == 1 && WALL.s_of(n.theta).abs() <= 2.0 * s_half)
+                .count();
+            assert_eq!(e.probes.len(), 4 * per_row);
+            // the hole read from missing returns, or from far ones
+            assert_eq!(e.open, behind.is_none());
+        }
+    }
+
+    #[test]
+    fn a_surface_close_behind_moves_the_split_to_the_midpoint() {
+        let (comp, frame) = (component(), frame());
         // 10 mm behind (5 sigma of the wall): halfway, 5 mm
         let (near, wr) = scene(Some(10.0));
         let t = close_behind_split(&near, &wr, &comp, &frame).unwrap();

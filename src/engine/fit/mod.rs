@@ -72,11 +72,41 @@ pub struct FitParams {
     /// envelope's tuning seeds 1000..4000 (0.25-0.30 all keep every range
     /// band's ECE near 0.05 there; the asserted study's seeds never tuned it).
     pub footprint_sigma_fraction: f64,
+    /// The same in a layer whose hole is read from missing returns (nothing
+    /// behind the port). There a mixed pixel either drops (read as hole) or
+    /// returns the wall's range, so the split also wanders over the mixed
+    /// part of the footprint (about 0.7 of the half footprint wide, uniform:
+    /// 0.2): hypot(0.28, 0.2) = 0.34 would add it; measured, it calibrates
+    /// those scenes but takes the 400-500 mm band's ECE at 0.5 mm to 0.053
+    /// on the tuning seeds (its scenes with a surface behind stay
+    /// underconfident), so it is 0.28 as the other.
+    pub footprint_sigma_fraction_open: f64,
     /// A port wall that is a stretch of the reference plane takes the
     /// reference's wide fit instead of growing its own (the paper's rig:
     /// one plane, fitted once). `false` fits both, as before this was added
     /// (benches/engine.rs compares the two).
     pub share_reference_plane: bool,
+    /// The wall returns of the layers without edges bound the circle
+    /// (circle.rs, `apply_probes`). Off: measured on the envelope (README,
+    /// accuracy), it meets issue 11's last goal but puts more answers at
+    /// confidence 0.90-0.95 at 0.5 mm, and the held-out study's confident
+    /// misses there rose from 4.6 % to 5.8 % (the bound is 5 %).
+    pub wall_return_probes: bool,
+    /// A wall return in a layer without edges bounds the circle (circle.rs,
+    /// `WallReturn`): the depth of the beam's centre inside the circle at
+    /// which such a return is as likely as not, as a fraction of the half
+    /// footprint. With a surface behind the port a mixed pixel returns a
+    /// range between the two and is not read as wall: a wall return needs
+    /// about three quarters of the footprint on the wall, its centre 0.35 of
+    /// the half footprint outside the circle (-0.35).
+    pub probe_depth_fraction: f64,
+    /// The same where the hole is read from missing returns (nothing
+    /// behind): a mixed pixel that returns reads the wall's range, so a
+    /// quarter of the footprint on the wall is enough (+0.35).
+    pub probe_depth_fraction_open: f64,
+    /// That threshold's spread, as a fraction of the half footprint: the
+    /// A1's angle jitter (0.05°) is 0.2 of its half cone (0.25°).
+    pub probe_softness_fraction: f64,
 }
 
 impl Default for FitParams {
@@ -96,7 +126,12 @@ impl Default for FitParams {
             wall_grow_deg: 50.0,
             beam_divergence_deg: 0.5,
             footprint_sigma_fraction: 0.28,
+            footprint_sigma_fraction_open: 0.28,
             share_reference_plane: true,
+            wall_return_probes: false,
+            probe_depth_fraction: -0.35,
+            probe_depth_fraction_open: 0.35,
+            probe_softness_fraction: 0.2,
         }
     }
 }
@@ -191,8 +226,15 @@ fn analyse(
         band,
         jump,
     };
-    let (points, rows_with_edges) = edges::edge_points(&near, &wall_range, rows, comp, &frame, p)?;
-    let fitted = circle::fit_port_circle(&points, cfg, rows)?;
+    let edges::Edges {
+        points,
+        rows_with_edges,
+        probes,
+        open,
+    } = edges::edge_points(&near, &wall_range, rows, comp, &frame, p)?;
+    let half_footprint = wall.half_footprint(p.beam_divergence_deg);
+    let wall_return = circle::WallReturn::for_footprint(half_footprint, open, p);
+    let fitted = circle::fit_port_circle(&points, &probes, wall_return, cfg, rows)?;
     let (circle, unconstrained) = (fitted.fit, fitted.unconstrained_r);
     let c = circle.circle;
     let to_deg = |s: f64| (wall.foot_angle + (s / wall.dist).atan()).to_degrees() * sign;
