@@ -128,7 +128,8 @@ def main():
     rows = []  # (figure, value, target, met)
     def row(name, value, target="", met=None):
         rows.append((name, value, target, "" if met is None else ("yes" if met else "NO")))
-    row("serde floor: serde_json into LocateRequest, median per body", f"{floor['floor_us']/1000:.2f} ms")
+    runs = ", ".join(f"{u/1000:.2f}" for u in floor.get("floor_us_runs", []))
+    row("serde floor: serde_json into LocateRequest, median per body", f"{floor['floor_us']/1000:.2f} ms" + (f" (median of {runs})" if runs else ""))
     row("  same through serde_path_to_error (the decode before)", f"{floor['tracked_us']/1000:.2f} ms")
     row("  api::decode_json (the plain serde decode, the fallback)", f"{floor['decode_us']/1000:.2f} ms")
     if "fast_us" in floor:
