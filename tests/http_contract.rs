@@ -336,6 +336,17 @@ fn mistakes() -> Vec<Case> {
     };
     vec![
         case(
+            "unknown reference: a capture at a bay that does not exist",
+            "/v1/captures?bay=no-such-bay",
+            j,
+            serde_json::to_vec(&small_scan()).unwrap(),
+            404,
+            Kind::NotFound,
+            Some("/bay"),
+            "no bay \"no-such-bay\"",
+            None,
+        ),
+        case(
             "malformed: cut short",
             "/v1/locate",
             j,
@@ -656,10 +667,19 @@ async fn a_table_of_mistakes_gets_problems_in_the_clients_words() {
         .map(|c| c.what.split(':').next().unwrap())
         .collect();
     assert!(table.len() >= 12 && kinds.len() >= 8, "{kinds:?}");
+    let spec = spec();
     for c in table {
         let (s, v) = post(&app, c.path, c.ct, c.body).await;
         let what = c.what;
         assert_eq!(s, c.status, "{what}: {v}");
+        // and the spec documents that status for the operation
+        let op = c.path.split('?').next().unwrap();
+        let responses = &spec["paths"][op]["post"]["responses"];
+        assert!(
+            responses.get(c.status.to_string()).is_some(),
+            "{what}: POST {op} does not document {}",
+            c.status
+        );
         assert_eq!(
             v["type"],
             format!("/problems/{}", c.kind.slug()),

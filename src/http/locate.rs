@@ -121,7 +121,7 @@ pub fn body_format(headers: &HeaderMap) -> Result<api::BodyFormat, Problem> {
     responses(
         (status = 200, description = "The port", body = LocateResponse),
         (status = 400, description = "Malformed JSON or CBOR, a wrong type, an unknown field", body = Problem, content_type = "application/problem+json"),
-        (status = 404, description = "Unknown capture_id", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown capture_id or bay", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body too large", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither JSON nor CBOR", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid values, port-not-found or reference-not-found", body = Problem, content_type = "application/problem+json"),

@@ -117,6 +117,7 @@ pub struct CsvPose {
     responses(
         (status = 201, description = "Stored", body = CaptureCreated, headers(("location" = String, description = "/v1/captures/{id}"))),
         (status = 400, description = "Malformed JSON or CSV (line and column named)", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown bay (the `bay` parameter)", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Too large", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Neither JSON nor CSV", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid values", body = Problem, content_type = "application/problem+json"),
