@@ -6,9 +6,9 @@
 //! tables per range band, and
 //! with `--svg` draws confidence against hit rate per bin, with the counts,
 //! for the tolerances 0.5, 1 and 2 mm. `--dump` prints one line per located
-//! scene; `--probes` turns on the wall returns' bound (FitParams), and the
-//! other flags (below) set the edge and wall-return models, for tuning on
-//! seeds 1000..4000.
+//! scene; `--no-probes` turns off the wall returns' bound (FitParams), and
+//! the other flags (below) set the edge and wall-return models, for tuning
+//! on seeds 1000..4000.
 
 use portloc::engine::metrics::ReliabilityBin;
 use portloc::engine::study::{self, TOLERANCES_MM};
@@ -102,8 +102,19 @@ fn main() {
     if let Some(f) = value_of("--footprint-open") {
         params.footprint_sigma_fraction_open = f;
     }
-    // --probes: the wall returns of layers without edges bound the circle
-    params.wall_return_probes = args.iter().any(|a| a == "--probes");
+    // --no-probes: the wall returns of layers without edges do not bound
+    // the circle; --no-ties: an edge's sigma is the gap at its split alone;
+    // --gap-mixed F: the fraction of the half footprint taken off a gap with
+    // a surface behind (FitParams)
+    if args.iter().any(|a| a == "--no-probes") {
+        params.wall_return_probes = false;
+    }
+    if args.iter().any(|a| a == "--no-ties") {
+        params.split_sigma_from_ties = false;
+    }
+    if let Some(f) = value_of("--gap-mixed") {
+        params.behind_gap_mixed_fraction = f;
+    }
     if let Some(f) = value_of("--probe-depth") {
         params.probe_depth_fraction = f;
     }
@@ -120,6 +131,7 @@ fn main() {
         "--probe-depth",
         "--probe-depth-open",
         "--probe-soft",
+        "--gap-mixed",
     ]
     .iter()
     .filter_map(|f| args.iter().position(|a| a == f).map(|i| i + 1))

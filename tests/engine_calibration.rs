@@ -196,16 +196,16 @@ fn envelope_study() {
             study::TOLERANCES_MM[t]
         );
     }
-    // errors above 5 mm among answers with confidence >= 0.5 at 2 mm: the
-    // issue asks for none. Three of the four of before had a surface 4.8-7
-    // sigma of range noise behind the port, whose returns the fixed wall
-    // band took for wall (edges.rs: close_behind_split). Not met: one
-    // remains, seed 10377 (nothing behind, 776 mm, 2 rotations: 5.10 mm, a
-    // 2.2-sigma error in height at confidence 0.545), where the answers' own
-    // covariances expect 1.0 (sigma 1.0). Held here at that one. The bound
-    // from the wall returns of layers without edges
-    // (FitParams::wall_return_probes) makes it 0 (10377: 3.02 mm), but takes
-    // the confident misses at 0.5 mm above 5 %, and is off (README, accuracy).
+    // errors above 5 mm among answers with confidence >= 0.5 at 2 mm: none.
+    // Of the four of before, three had a surface 4.8-7 sigma of range noise
+    // behind the port, whose returns the fixed wall band took for wall
+    // (edges.rs: close_behind_split); the last (seed 10377: nothing behind,
+    // 776 mm, 2 rotations, 5.10 mm at confidence 0.545) took the edge sigmas
+    // by background and the wall returns of every layer without edges
+    // (FitParams): 2.14 mm at 0.85. 0 here, 0.2 expected by the answers' own
+    // covariances; 0 on seeds 20000..45000 too (README, accuracy). The count
+    // is a draw of rare events: a model whose covariances expect 0.2 may
+    // show one.
     let (expected, sd) = s.confident_far_expected;
     let located = s.n - s.refused;
     println!(
@@ -213,7 +213,7 @@ fn envelope_study() {
         s.confident_far_misses
     );
     assert!(
-        s.confident_far_misses <= 1,
+        s.confident_far_misses == 0,
         "{} errors above 5 mm at confidence >= 0.5 ({expected:.1} expected)",
         s.confident_far_misses
     );

@@ -30,7 +30,11 @@ struct RowEdges {
 /// Best split between a "wall" side and a "hole" side of a sorted sequence.
 /// `wall_first`: wall samples are expected before the split. Returns the
 /// edge position and its sigma (gap / sqrt 12).
-pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64, f64)> {
+pub(super) fn best_split(
+    seq: &[(f64, Class)],
+    wall_first: bool,
+    ties_widen: bool,
+) -> Option<(f64, f64)> {
     let mut pts: Vec<(f64, bool)> = Vec::with_capacity(seq.len());
     pts.extend(seq.iter().filter_map(|&(s, c)| match c {
         Class::Wall => Some((s, true)),
@@ -76,7 +80,15 @@ pub(super) fn best_split(seq: &[(f64, Class)], wall_first: bool) -> Option<(f64,
         return None;
     }
     let (a, b) = (pts[k - 1].0, pts[k].0);
-    Some(((a + b) / 2.0, (b - a).abs() / 12f64.sqrt()))
+    let spread = if ties_widen {
+        // every tied split explains the samples as well: the edge lies
+        // anywhere from the sample before the first to the one after the last
+        let (lo, hi) = (best_ks[0].max(1), best_ks[best_ks.len() - 1].min(n - 1));
+        (pts[hi].0 - pts[lo - 1].0).abs()
+    } else {
+        (b - a).abs()
+    };
+    Some(((a + b) / 2.0, spread / 12f64.sqrt()))
 }
 
 /// Sorts `v` by `cmp`, a total order with no two elements equal (so every
@@ -216,7 +228,11 @@ pub(super) struct Edges {
 
 /// The edge points of a candidate: per layer (the candidate's rows and one
 /// either side) the left and right edge along the wall, as fit points in
-/// (wall coordinate, height); and how many layers gave any.
+/// (wall coordinate, height); and how many layers gave any. With the
+/// probes, every other layer without an edge gives its wall returns: the
+/// fitted circle can reach beyond the rows where the hole showed (a surface
+/// close behind the port in a noisy scan hides the hole in its top and
+/// bottom layers), and only those layers say it does not.
 pub(super) fn edge_points(
     near: &[Near],
     wall_range: &[f64],
@@ -226,14 +242,24 @@ pub(super) fn edge_points(
     p: &FitParams,
 ) -> Result<Edges, NotFound> {
     let (wall, band, jump) = (f.wall, f.band, f.jump);
-    let lo = comp.row_lo.saturating_sub(1);
-    let hi = (comp.row_hi + 1).min(rows.len() - 1);
+    // edges from the candidate's rows and one either side; with the probes,
+    // every layer is looked at, for the circle may reach beyond them
+    let (edge_lo, edge_hi) = (
+        comp.row_lo.saturating_sub(1),
+        (comp.row_hi + 1).min(rows.len() - 1),
+    );
+    let (lo, hi) = if p.wall_return_probes {
+        (0, rows.len() - 1)
+    } else {
+        (edge_lo, edge_hi)
+    };
     let s_center = wall.s_of(f.c_theta);
     let s_half = wall.dist * (f.half + 1f64.to_radians()).tan();
     // Wall below `wall_hi` (and above -band), hole beyond `hole_lo`; in
     // between ambiguous. A surface close behind the port moves both to the
     // midpoint between it and the wall (see `close_behind_split`).
-    let (wall_hi, hole_lo) = match close_behind_split(near, wall_range, comp, f) {
+    let split_at_mid = close_behind_split(near, wall_range, comp, f);
+    let (wall_hi, hole_lo) = match split_at_mid {
         Some(t) => (t, t),
         None => (band, jump),
     };
@@ -310,7 +336,10 @@ pub(super) fn edge_points(
             // prefix of it, those at or after it a suffix
             let left = &seq[..seq.partition_point(|x| x.0 <= mid)];
             let right = &seq[seq.partition_point(|x| x.0 < mid)..];
-            (best_split(left, true), best_split(right, false))
+            (
+                best_split(left, true, p.split_sigma_from_ties),
+                best_split(right, false, p.split_sigma_from_ties),
+            )
         };
         // a layer without edges: its wall returns bound the circle
         if p.wall_return_probes && left.is_none() && right.is_none() {
@@ -320,12 +349,14 @@ pub(super) fn edge_points(
                     .map(|x| (x.0, z)),
             );
         }
-        edges.push(RowEdges {
-            z,
-            open: drop_is_hole,
-            left,
-            right,
-        });
+        if (edge_lo..=edge_hi).contains(&(lo + k)) {
+            edges.push(RowEdges {
+                z,
+                open: drop_is_hole,
+                left,
+                right,
+            });
+        }
     }
     // the beam's footprint at the wall: the edge lies somewhere within it
     let half_footprint = wall.half_footprint(p.beam_divergence_deg);
@@ -340,6 +371,17 @@ pub(super) fn edge_points(
         let footprint = half_footprint * fraction;
         let mut any = false;
         for (s, sd) in [e.left, e.right].into_iter().flatten() {
+            // with a surface behind, the gap holds the mixed pixels' zone
+            // (their ranges between wall and hole are neither), whose width
+            // is the beam's, not doubt about the edge; parted halfway to a
+            // surface close behind, those ranges are wall or hole, and the
+            // gap is the samples' own
+            let sd = if e.open || split_at_mid.is_some() {
+                sd
+            } else {
+                (sd * 12f64.sqrt() - p.behind_gap_mixed_fraction * half_footprint).max(0.0)
+                    / 12f64.sqrt()
+            };
             points.push(FitPoint {
                 x: s,
                 y: e.z,
@@ -471,36 +513,45 @@ mod tests {
         (near, wall_range)
     }
 
+    /// The scene's 11 layers, 2 mm apart from 100 mm.
+    fn layers() -> Vec<(f64, Vec<usize>)> {
+        (0..=10)
+            .map(|r| (100.0 + 2.0 * r as f64, vec![r]))
+            .collect()
+    }
+
     #[test]
     fn layers_without_edges_give_their_wall_returns_as_probes() {
-        let rows: Vec<(f64, Vec<usize>)> = (0..=10)
-            .map(|r| (100.0 + 2.0 * r as f64, vec![r]))
-            .collect();
+        let rows = layers();
         let (comp, f) = (component(), frame());
-        let on = FitParams {
-            wall_return_probes: true,
+        let on = FitParams::default();
+        assert!(on.wall_return_probes);
+        let no_probes = FitParams {
+            wall_return_probes: false,
             ..FitParams::default()
         };
         for behind in [None, Some(60.0)] {
             let (near, wr) = scene(behind);
-            // off (the default): no probes are gathered
-            let off = edge_points(&near, &wr, &rows, &comp, &f, &FitParams::default()).unwrap();
+            // off: no probes are gathered
+            let off = edge_points(&near, &wr, &rows, &comp, &f, &no_probes).unwrap();
             assert!(off.probes.is_empty());
             let e = edge_points(&near, &wr, &rows, &comp, &f, &on).unwrap();
-            assert_eq!(e.points.len(), off.points.len());
-            // edges in the port's rows 3..=7, probes from the others the
-            // candidate reaches (its rows 2..=8 and one either side)
+            // the probes add no edge
+            assert_eq!(e.points, off.points);
+            // edges in the port's rows 3..=7, probes from every other layer,
+            // beyond the candidate's rows too (its rows 2..=8 and one either
+            // side give the edges): the circle may reach past them
             assert_eq!(e.rows_with_edges, 5);
             let mut zs: Vec<f64> = e.probes.iter().map(|p| p.1).collect();
             zs.dedup();
-            assert_eq!(zs, [102.0, 104.0, 116.0, 118.0], "{behind:?}");
+            assert_eq!(zs, [100.0, 102.0, 104.0, 116.0, 118.0, 120.0], "{behind:?}");
             // every sample of those rows within twice the core is a probe
             let s_half = WALL.dist * (f.half + 1f64.to_radians()).tan();
             let per_row = near
                 .iter()
                 .filter(|n| n.row == 1 && WALL.s_of(n.theta).abs() <= 2.0 * s_half)
                 .count();
-            assert_eq!(e.probes.len(), 4 * per_row);
+            assert_eq!(e.probes.len(), 6 * per_row);
             // the hole read from missing returns, or from far ones
             assert_eq!(e.open, behind.is_none());
         }
@@ -525,12 +576,12 @@ mod tests {
         // wall at 0..4, hole from 5: the edge is at 4.5, sigma gap / sqrt 12
         let seq: Vec<(f64, Class)> =
             [(0.0, W), (2.0, W), (4.0, W), (5.0, Hole), (7.0, Hole)].into();
-        let (s, sd) = best_split(&seq, true).unwrap();
+        let (s, sd) = best_split(&seq, true, false).unwrap();
         assert_eq!(s, 4.5);
         assert!((sd - 1.0 / 12f64.sqrt()).abs() < 1e-12);
         // the mirror: hole first, then wall
         let seq: Vec<(f64, Class)> = [(0.0, Hole), (1.0, Hole), (3.0, W), (4.0, W)].into();
-        assert_eq!(best_split(&seq, false).unwrap().0, 2.0);
+        assert_eq!(best_split(&seq, false, false).unwrap().0, 2.0);
     }
 
     #[test]
@@ -546,9 +597,72 @@ mod tests {
             (5.0, Hole),
         ]
         .into();
-        assert_eq!(best_split(&seq, true).unwrap().0, 3.5);
+        assert_eq!(best_split(&seq, true, false).unwrap().0, 3.5);
         // all wall: no edge
         let seq: Vec<(f64, Class)> = [(0.0, W), (1.0, W)].into();
-        assert_eq!(best_split(&seq, true), None);
+        assert_eq!(best_split(&seq, true, false), None);
+    }
+
+    #[test]
+    fn tied_splits_widen_the_sigma() {
+        // a mixed pixel read as hole at 2 and one read as wall at 3: the
+        // splits after 1 and after 3 explain the samples equally (one wrong
+        // each); the edge is placed in the later gap, and may lie anywhere
+        // from 1 to 4
+        let seq: Vec<(f64, Class)> = [
+            (0.0, W),
+            (1.0, W),
+            (2.0, Hole),
+            (3.0, W),
+            (4.0, Hole),
+            (5.0, Hole),
+        ]
+        .into();
+        let (s, sd) = best_split(&seq, true, false).unwrap();
+        assert_eq!(s, 3.5);
+        assert!((sd - 1.0 / 12f64.sqrt()).abs() < 1e-12);
+        let (s, sd) = best_split(&seq, true, true).unwrap();
+        assert_eq!(s, 3.5);
+        assert!((sd - 3.0 / 12f64.sqrt()).abs() < 1e-12, "{sd}");
+        // one best split: the same either way
+        let clean: Vec<(f64, Class)> =
+            [(0.0, W), (2.0, W), (4.0, W), (5.0, Hole), (7.0, Hole)].into();
+        assert_eq!(
+            best_split(&clean, true, true),
+            best_split(&clean, true, false)
+        );
+    }
+
+    #[test]
+    fn the_mixed_zone_is_taken_off_the_gap_with_a_surface_behind() {
+        let rows = layers();
+        let (comp, f) = (component(), frame());
+        let with = |fraction: f64| FitParams {
+            behind_gap_mixed_fraction: fraction,
+            ..FitParams::default()
+        };
+        let h = WALL.half_footprint(FitParams::default().beam_divergence_deg);
+        let footprint = h * FitParams::default().footprint_sigma_fraction;
+        // a surface 60 mm behind: samples every 0.25 deg (3.05 mm at 700 mm),
+        // so each edge's gap is one step; the mixed zone (0.7 of the half
+        // footprint, 2.14 mm) comes off it
+        let (near, wr) = scene(Some(60.0));
+        let whole = edge_points(&near, &wr, &rows, &comp, &f, &with(0.0)).unwrap();
+        let less = edge_points(&near, &wr, &rows, &comp, &f, &with(0.7)).unwrap();
+        assert_eq!(whole.points.len(), less.points.len());
+        assert!(!whole.points.is_empty());
+        let step = WALL.dist * 0.25f64.to_radians();
+        for (a, b) in whole.points.iter().zip(&less.points) {
+            assert_eq!((a.x, a.y, a.sy), (b.x, b.y, b.sy));
+            let split = |q: &FitPoint| (q.sx * q.sx - footprint * footprint).sqrt();
+            assert!((split(a) - step / 12f64.sqrt()).abs() < 0.05, "{a:?}");
+            let want = (step - 0.7 * h) / 12f64.sqrt();
+            assert!((split(b) - want).abs() < 0.05, "{b:?} {want}");
+        }
+        // nothing behind: the gap is the samples' own, and stays whole
+        let (near, wr) = scene(None);
+        let a = edge_points(&near, &wr, &rows, &comp, &f, &with(0.0)).unwrap();
+        let b = edge_points(&near, &wr, &rows, &comp, &f, &with(0.7)).unwrap();
+        assert_eq!(a.points, b.points);
     }
 }

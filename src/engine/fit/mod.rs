@@ -75,11 +75,13 @@ pub struct FitParams {
     /// The same in a layer whose hole is read from missing returns (nothing
     /// behind the port). There a mixed pixel either drops (read as hole) or
     /// returns the wall's range, so the split also wanders over the mixed
-    /// part of the footprint (about 0.7 of the half footprint wide, uniform:
-    /// 0.2): hypot(0.28, 0.2) = 0.34 would add it; measured, it calibrates
-    /// those scenes but takes the 400-500 mm band's ECE at 0.5 mm to 0.053
-    /// on the tuning seeds (its scenes with a surface behind stay
-    /// underconfident), so it is 0.28 as the other.
+    /// part of the footprint: the beam centre from 0.35 of the half
+    /// footprint outside the circle to 0.35 inside (a return needs three
+    /// quarters of the footprint on the wall to read pure wall, and one
+    /// quarter to read anything), 0.7 wide, uniform: 0.2. hypot(0.28, 0.2)
+    /// = 0.34. Measured on the tuning seeds 1000..4000 with the two terms
+    /// below, those scenes' normalised squared errors are 1.01, 1.04, 0.97
+    /// (they were 1.21, 1.04, 1.14 at 0.28).
     pub footprint_sigma_fraction_open: f64,
     /// A port wall that is a stretch of the reference plane takes the
     /// reference's wide fit instead of growing its own (the paper's rig:
@@ -87,10 +89,13 @@ pub struct FitParams {
     /// (benches/engine.rs compares the two).
     pub share_reference_plane: bool,
     /// The wall returns of the layers without edges bound the circle
-    /// (circle.rs, `apply_probes`). Off: measured on the envelope (README,
-    /// accuracy), it meets issue 11's last goal but puts more answers at
-    /// confidence 0.90-0.95 at 0.5 mm, and the held-out study's confident
-    /// misses there rose from 4.6 % to 5.8 % (the bound is 5 %).
+    /// (circle.rs, `apply_probes`), from every layer that shows none, beyond
+    /// the candidate's rows too. On: at long range a small port's top and
+    /// bottom layers show no edge, and their wall returns are all that holds
+    /// its height (README, accuracy). Alone, with the edge sigmas of before,
+    /// it made the answers at confidence 0.90-0.95 overconfident; with the
+    /// edge sigmas by background (`footprint_sigma_fraction_open`,
+    /// `split_sigma_from_ties`, `behind_gap_mixed_fraction`) they are not.
     pub wall_return_probes: bool,
     /// A wall return in a layer without edges bounds the circle (circle.rs,
     /// `WallReturn`): the depth of the beam's centre inside the circle at
@@ -107,6 +112,23 @@ pub struct FitParams {
     /// That threshold's spread, as a fraction of the half footprint: the
     /// A1's angle jitter (0.05°) is 0.2 of its half cone (0.25°).
     pub probe_softness_fraction: f64,
+    /// An edge's split sigma spans every split that explains the layer's
+    /// samples as well (ties), not only the gap at the one chosen. With
+    /// nothing behind the port the mixed pixels read wall or hole at random
+    /// (dropped or not), and several splits tie; the gap at the middle one
+    /// alone understated where the edge may be. `false`: the gap alone, as
+    /// before this was added.
+    pub split_sigma_from_ties: bool,
+    /// With a surface behind the port, the gap between an edge's last wall
+    /// sample and its first hole sample holds the mixed pixels (dropped, or
+    /// a range between the two), whose zone is the beam's own: 0.7 of the
+    /// half footprint wide (see `footprint_sigma_fraction_open`), centred on
+    /// the edge. That part of the gap is not doubt about where the edge is,
+    /// and is taken off before the gap's sigma (gap / sqrt 12). 0: the whole
+    /// gap, as before this was added, when those scenes were underconfident
+    /// (normalised squared errors 0.71, 1.02, 0.78 on the tuning seeds; with
+    /// 0.7, 0.97, 1.02, 0.91).
+    pub behind_gap_mixed_fraction: f64,
 }
 
 impl Default for FitParams {
@@ -126,12 +148,14 @@ impl Default for FitParams {
             wall_grow_deg: 50.0,
             beam_divergence_deg: 0.5,
             footprint_sigma_fraction: 0.28,
-            footprint_sigma_fraction_open: 0.28,
+            footprint_sigma_fraction_open: 0.34,
             share_reference_plane: true,
-            wall_return_probes: false,
+            wall_return_probes: true,
             probe_depth_fraction: -0.35,
             probe_depth_fraction_open: 0.35,
             probe_softness_fraction: 0.2,
+            split_sigma_from_ties: true,
+            behind_gap_mixed_fraction: 0.7,
         }
     }
 }
