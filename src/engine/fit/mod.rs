@@ -124,10 +124,13 @@ pub struct FitParams {
     /// a range between the two), whose zone is the beam's own: 0.7 of the
     /// half footprint wide (see `footprint_sigma_fraction_open`), centred on
     /// the edge. That part of the gap is not doubt about where the edge is,
-    /// and is taken off before the gap's sigma (gap / sqrt 12). 0: the whole
-    /// gap, as before this was added, when those scenes were underconfident
-    /// (normalised squared errors 0.71, 1.02, 0.78 on the tuning seeds; with
-    /// 0.7, 0.97, 1.02, 0.91).
+    /// and is taken off before the gap's sigma (gap / sqrt 12). Not where
+    /// wall and hole are parted halfway to a surface close behind
+    /// (edges.rs, `close_behind_split`): there the ranges between are wall
+    /// or hole, and the gap is the samples' own. 0: the whole gap, as before
+    /// this was added, when those scenes were underconfident (normalised
+    /// squared errors 0.71, 1.02, 0.78 on the tuning seeds; with 0.7 and the
+    /// other terms of 2026-12-20, 0.95, 1.02, 0.88).
     pub behind_gap_mixed_fraction: f64,
 }
 
