@@ -14,13 +14,45 @@ use proptest::prelude::*;
 use serde_json::Value;
 use std::path::Path;
 
-/// The same number: bit for bit, or within a few units in the last place
-/// (serde_json's default parser is best-effort far from the decimal
-/// point, e.g. 7.629313231327468e-199 for the correctly rounded
+/// The same number: bit for bit, or of the same sign and within 8 units in
+/// the last place (zeros of either sign are equal, as `==` has them;
+/// serde_json's default parser is best-effort far from the
+/// decimal point, e.g. 7.629313231327468e-199 for the correctly rounded
 /// 7.6293132313274665e-199; `fastjson`'s unit tests check that the fast
-/// path is correctly rounded).
+/// path is correctly rounded). Counted in units in the last place, not
+/// relative to the value: a subnormal has fewer bits, and one unit of
+/// -7.0173979216819e-310 (the correctly rounded value, serde_json's
+/// -7.01739792168188e-310) is 3e-14 of it.
 fn close(a: f64, b: f64) -> bool {
-    a.to_bits() == b.to_bits() || (a - b).abs() <= a.abs().max(b.abs()) * 8.0 * f64::EPSILON
+    let units = (a.to_bits() as i64)
+        .wrapping_sub(b.to_bits() as i64)
+        .unsigned_abs();
+    // `==` as before for the zeros: 0.0 and -0.0 are one number to it
+    a == b || (a.is_sign_negative() == b.is_sign_negative() && units <= 8)
+}
+
+#[test]
+fn close_counts_units_in_the_last_place() {
+    let next = |x: f64, k: u64| f64::from_bits(x.to_bits() + k);
+    for x in [
+        1.0,
+        7.6293132313274665e-199,
+        3.5e300,
+        -2.5,
+        5e-324,
+        -7.0173979216819e-310,
+    ] {
+        assert!(
+            close(x, x) && close(x, next(x, 8)) && close(next(x, 8), x),
+            "{x}"
+        );
+        assert!(!close(x, next(x, 9)), "{x}");
+    }
+    // the case proptest found: one unit apart, in a subnormal
+    assert!(close(-7.0173979216819e-310, -7.01739792168188e-310));
+    // a sign is never a rounding
+    assert!(!close(5e-324, -5e-324) && close(0.0, -0.0));
+    assert!(!close(1.0, 1.0 + 1e-9));
 }
 
 fn same_value(a: &Value, b: &Value) -> bool {
