@@ -30,13 +30,13 @@ impl Wall {
             inliers: f.inliers,
         }
     }
-    /// Coordinate along the wall (ccw positive) of the beam at sensor angle `theta`.
-    #[inline]
     /// The half-width of the beam's footprint on the wall (mm), for a full
     /// cone angle `divergence_deg`.
     pub(super) fn half_footprint(&self, divergence_deg: f64) -> f64 {
         self.dist * (divergence_deg.to_radians() / 2.0).tan()
     }
+    /// Coordinate along the wall (ccw positive) of the beam at sensor angle `theta`.
+    #[inline]
     pub(super) fn s_of(&self, theta: f64) -> f64 {
         self.dist * (theta - self.foot_angle).tan()
     }
